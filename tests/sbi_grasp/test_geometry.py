@@ -1,0 +1,73 @@
+import numpy as np
+import pytest
+import torch
+
+from sbi_grasp import geometry as g
+
+
+def test_matrix_round_trip_ignores_sign():
+    rng = np.random.default_rng(0)
+    q = g.random_quat(500, rng)
+    R = g.quat_to_matrix(q)
+    assert np.allclose(R @ np.swapaxes(R, -1, -2), np.eye(3), atol=1e-12)
+    assert np.allclose(np.linalg.det(R), 1.0)
+    q2 = g.matrix_to_quat(R)
+    assert np.allclose(np.abs((q * q2).sum(-1)), 1.0, atol=1e-10)
+    assert np.allclose(g.quat_to_matrix(-q), R)
+
+
+def test_torch_matches_numpy_and_has_gradients():
+    rng = np.random.default_rng(1)
+    q = g.random_quat(10, rng)
+    qt = torch.tensor(q, requires_grad=True)
+    R = g.quat_to_matrix(qt)
+    assert np.allclose(R.detach().numpy(), g.quat_to_matrix(q))
+    R.sum().backward()
+    assert torch.isfinite(qt.grad).all()
+    assert np.allclose(g.matrix_to_quat(R.detach()).numpy(), g.matrix_to_quat(g.quat_to_matrix(q)))
+
+
+def test_multiply_composes_rotations():
+    rng = np.random.default_rng(2)
+    a, b = g.random_quat(20, rng), g.random_quat(20, rng)
+    lhs = g.quat_to_matrix(g.quat_multiply(a, b))
+    rhs = g.quat_to_matrix(a) @ g.quat_to_matrix(b)
+    assert np.allclose(lhs, rhs, atol=1e-12)
+    assert np.allclose(g.quat_angle(g.quat_multiply(a, g.quat_conjugate(a)),
+                                    np.array([0, 0, 0, 1.0])), 0, atol=1e-6)
+
+
+def test_top_down_points_down():
+    z = g.quat_to_matrix(np.array(g.TOP_DOWN))[:, 2]
+    assert np.allclose(z, [0, 0, -1])
+
+
+def test_random_quat_is_uniform_chi2():
+    # χ² test on the distribution of |w| (uniform on S³ ⇒ density of w ∝ sqrt(1 - w²)); the
+    # cell probabilities come from the exact CDF. 10 cells, p-value threshold 1e-3.
+    from scipy import stats
+    rng = np.random.default_rng(3)
+    w = np.abs(g.random_quat(20000, rng)[:, 3])
+    edges = np.linspace(0, 1, 11)
+    cdf = (2 / np.pi) * (edges * np.sqrt(1 - edges**2) + np.arcsin(edges))
+    expected = np.diff(cdf) * len(w)
+    observed, _ = np.histogram(w, edges)
+    assert stats.chisquare(observed, expected).pvalue > 1e-3
+
+
+def test_pose_inverse():
+    rng = np.random.default_rng(4)
+    T = g.pose_matrix(rng.normal(size=3), g.random_quat(1, rng)[0])
+    assert np.allclose(T @ g.pose_inverse(T), np.eye(4))
+
+
+@pytest.mark.parametrize("h, msg", [
+    (np.zeros((3, 6)), "shape"),
+    (np.array([[0.1, 0.1, 0.1, 0, 0, 0, np.nan]]), "NaN"),
+    (np.array([[0.1, 0.1, 0.1, 0, 0, 0, 0.0]]), "zero quaternion"),
+    (np.array([[0.1, 0.1, 0.1, 0, 0, 0, 2.0]]), "not unit"),
+    (np.array([[0.5, 0.1, 0.1, 0, 0, 0, 1.0]]), "outside the workspace"),
+])
+def test_check_grasps_names_the_problem(h, msg):
+    with pytest.raises(ValueError, match=msg):
+        g.check_grasps(h, g.Workspace())
