@@ -43,6 +43,8 @@ __all__ = [
     "transform_points",
     "check_grasps",
     "TOP_DOWN",
+    "yaw_to_matrix",
+    "yaw_to_quat",
 ]
 
 WORKSPACE_SIZE = 0.30
@@ -244,3 +246,23 @@ def check_grasps(h, workspace: Workspace | None = None, *, atol: float = 1e-3,
             raise ValueError(
                 f"{name}: position {i} = {a[i, :3].round(4).tolist()} is outside the workspace "
                 f"[0, {workspace.size}]^3")
+
+
+def yaw_to_matrix(u):
+    """Top-down hand orientation turned by a yaw about the z axis of F_S.
+
+    ``u: (*, 2)`` is the unit vector ``(cos θ, sin θ)`` on S¹ (the 4-DoF orientation) →
+    ``(*, 3, 3)``, the rotation ``Rz(θ) · diag(1, -1, -1)``: approach along -z of F_S and the
+    hand's y axis (the fingers' direction) along ``(s, -c, 0)``. ``θ = 0`` gives ``TOP_DOWN``.
+    """
+    lib = _lib(u)
+    c, s = u[..., 0], u[..., 1]
+    zero = c * 0
+    one = zero + 1
+    rows = [_stack(lib, [c, s, zero]), _stack(lib, [s, -c, zero]), _stack(lib, [zero, zero, -one])]
+    return _stack(lib, rows, axis=-2)
+
+
+def yaw_to_quat(u):
+    """Scalar-last quaternion of :func:`yaw_to_matrix`. ``u: (*, 2)`` → ``(*, 4)``."""
+    return matrix_to_quat(yaw_to_matrix(u))

@@ -71,3 +71,13 @@ def test_pose_inverse():
 def test_check_grasps_names_the_problem(h, msg):
     with pytest.raises(ValueError, match=msg):
         g.check_grasps(h, g.Workspace())
+
+
+def test_yaw_zero_is_top_down_and_yaw_rotates_about_z():
+    q0 = g.yaw_to_quat(np.array([1.0, 0.0]))
+    assert g.quat_angle(q0, np.array(g.TOP_DOWN)) < 1e-7
+    th = 0.7
+    q = g.yaw_to_quat(np.array([np.cos(th), np.sin(th)]))
+    assert abs(g.quat_angle(q, q0) - th) < 1e-7
+    R = g.yaw_to_matrix(torch.tensor([[np.cos(th), np.sin(th)]]))
+    assert torch.allclose(R[0, :, 2], torch.tensor([0, 0, -1.0], dtype=R.dtype))
