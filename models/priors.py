@@ -1,0 +1,111 @@
+"""Priors over hand configurations, for model files to use and users to swap.
+
+Position priors (x ∈ R³, F_S):
+
+* :class:`OccupancyPrior` — the paper's eq. 4, p(x | o=1, P) ∝ p(o=1 | x, P) U(x): the occupancy
+  network's probability that x lies inside an object, times a uniform over the workspace. Its
+  ``sample`` is exact rejection sampling (uniform proposals accepted with probability
+  σ(logit) ≤ 1), so round-0 samples need no Markov chain.
+* :func:`uniform_position` — U(workspace), the uninformed alternative.
+
+Orientation priors (q ∈ S³ scalar-last, or u ∈ S¹ for top-down grasps):
+
+* :class:`~models.sphere.UniformSphere` — the paper's uniform prior on S³ (or S¹).
+* :func:`top_down_orientation` — a von Mises–Fisher prior on S³ concentrated around the top-down
+  hand orientation: a legitimate prior when the user knows grasps come from above (the posterior
+  is always relative to the prior the model states).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from pyro.distributions import Uniform, constraints
+from pyro.distributions.torch_distribution import TorchDistribution
+
+from models.sphere import UniformSphere, VonMisesFisher
+from sbi_grasp.geometry import TOP_DOWN, Workspace
+
+__all__ = ["OccupancyPrior", "uniform_position", "uniform_orientation", "top_down_orientation",
+           "UniformSphere", "VonMisesFisher"]
+
+
+class OccupancyPrior(TorchDistribution):
+    """p(x | o=1, P) ∝ σ(f(x, P)) · U(x; workspace), eq. 4.
+
+    ``log_prob`` is ``log σ(f) − log V`` (up to the constant log p(o=1 | P), which does not
+    depend on x). The occupancy logits ``f`` come from ``logit_fn``, a callable mapping points
+    ``(N, 3)`` to logits ``(N,)`` — for a trained network, ``lambda x: net.logits(planes, x)``
+    on an encoded scene.
+
+    Args:
+        logit_fn: occupancy logits of query points, ``(N, 3) → (N,)``, differentiable.
+        workspace: the uniform base measure's support.
+        batch_shape: batch shape of the distribution (for vectorised chains).
+        max_proposals: rejection-sampling budget per requested sample.
+    """
+
+    arg_constraints = {}
+    has_rsample = False
+
+    def __init__(self, logit_fn, workspace: Workspace | None = None, batch_shape=torch.Size(),
+                 max_proposals: int = 2000, validate_args=None) -> None:
+        self.logit_fn = logit_fn
+        self.workspace = workspace or Workspace()
+        self.max_proposals = max_proposals
+        super().__init__(torch.Size(batch_shape), torch.Size([3]), validate_args=validate_args)
+
+    @constraints.dependent_property(is_discrete=False, event_dim=1)
+    def support(self):
+        return constraints.independent(constraints.interval(0.0, self.workspace.size), 1)
+
+    def expand(self, batch_shape, _instance=None):
+        return OccupancyPrior(self.logit_fn, self.workspace, batch_shape, self.max_proposals)
+
+    def logits(self, x: torch.Tensor) -> torch.Tensor:
+        flat = x.reshape(-1, 3)
+        return self.logit_fn(flat).reshape(x.shape[:-1])
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        inside = self.workspace.contains(x)
+        lp = torch.nn.functional.logsigmoid(self.logits(x)) - math.log(self.workspace.volume)
+        return torch.where(inside, lp, torch.full_like(lp, -math.inf))
+
+    @torch.no_grad()
+    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        shape = torch.Size(sample_shape) + self.batch_shape
+        n = max(1, shape.numel())
+        size = self.workspace.size
+        accepted = []
+        total = 0
+        proposals = 0
+        chunk = max(256, 32 * n)
+        while total < n:
+            if proposals > self.max_proposals * n:
+                raise RuntimeError(
+                    f"occupancy prior: {total} of {n} samples accepted after {proposals} "
+                    "uniform proposals; the occupancy network sees almost nothing occupied "
+                    "(is the point cloud empty or the network untrained?)")
+            x = torch.rand(chunk, 3) * size
+            keep = torch.rand(chunk) < torch.sigmoid(self.logit_fn(x))
+            accepted.append(x[keep])
+            total += int(keep.sum())
+            proposals += chunk
+        return torch.cat(accepted)[:n].reshape(shape + (3,))
+
+
+def uniform_position(workspace: Workspace | None = None) -> TorchDistribution:
+    """U(workspace) on x ∈ R³."""
+    ws = workspace or Workspace()
+    return Uniform(torch.zeros(3), torch.full((3,), ws.size)).to_event(1)
+
+
+def uniform_orientation(dim: int = 4) -> UniformSphere:
+    """Uniform on S³ (``dim=4``, quaternions) or S¹ (``dim=2``, top-down yaw)."""
+    return UniformSphere(dim)
+
+
+def top_down_orientation(kappa: float = 10.0) -> VonMisesFisher:
+    """von Mises–Fisher on S³ around the top-down hand orientation, concentration ``kappa``."""
+    return VonMisesFisher(torch.tensor(TOP_DOWN), torch.tensor(float(kappa)))

@@ -1,0 +1,1 @@
+"""sbi_grasp/data."""

@@ -1,0 +1,253 @@
+"""The data-generating process of one scene, and resumable dataset jobs (paper eqs. 17-22).
+
+For scene ``i`` of a dataset with root seed ``s`` the random stream is
+``np.random.default_rng(np.random.SeedSequence(s, spawn_key=(i,)))``: any scene can be regenerated
+alone, and a run spread over many workers equals a serial one.
+
+One scene:
+
+1. z ~ p(z): a packed scene is built and settled (``sim/scene.py``);
+2. I ~ p(I | z, T_WC): a viewpoint is sampled and a noisy depth image rendered (``sim/camera.py``);
+3. P = f(I, T_WC, K): the 2048-point cloud in F_S (``perception.py``);
+4. occupancy queries and their labels from the posed collision meshes;
+5. h ~ proposal(h | P), and S ~ p(S | h, z) by executing every grasp from the settled state
+   (``sim/gripper.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sbi_grasp.data.proposals import Proposal, proposal_from_name
+from sbi_grasp.data.shards import read_shard, shard_is_valid, shard_path, write_shard
+
+__all__ = ["SimulationConfig", "SceneSimulator", "scene_rng", "simulate", "load_dataset",
+           "DatasetMismatchError"]
+
+_MAX_SCENE_RETRIES = 20
+
+
+class DatasetMismatchError(ValueError):
+    """An output folder that already holds a dataset made with another configuration."""
+
+
+@dataclass(frozen=True)
+class SimulationConfig:
+    """Everything that fixes the content of a dataset.
+
+    Args:
+        scenes: number of scenes.
+        grasps_per_scene: grasps executed on each settled scene.
+        proposal: built-in proposal name (``uniform``, ``topdown``) used when no proposal object
+            is given to :func:`simulate`; recorded in ``dataset.json``.
+        seed: root seed; scene ``i`` uses ``SeedSequence(seed, spawn_key=(i,))``.
+        objects: object set, a folder of URDFs or ``None`` for ``$SBI_GRASP_OBJECTS`` / the
+            embedded default.
+        split: ``train`` or ``test`` split of the object set.
+        n_objects: fixed object count, or ``None`` for N ~ Pois(4) + 1.
+        occupancy_uniform, occupancy_surface: occupancy queries per scene.
+        scenes_per_shard: scenes in each shard file.
+        depth_noise: ``dex`` (GIGA's model) or ``none``.
+    """
+
+    scenes: int = 8
+    grasps_per_scene: int = 100
+    proposal: str = "uniform"
+    seed: int = 0
+    objects: str | None = None
+    split: str = "train"
+    n_objects: int | None = None
+    occupancy_uniform: int = 2048
+    occupancy_surface: int = 2048
+    scenes_per_shard: int = 4
+    depth_noise: str = "dex"
+
+    def __post_init__(self) -> None:
+        if self.scenes < 1:
+            raise ValueError(f"scenes must be ≥ 1, got {self.scenes}")
+        if self.grasps_per_scene < 1:
+            raise ValueError(f"grasps_per_scene must be ≥ 1, got {self.grasps_per_scene}")
+        if self.scenes_per_shard < 1:
+            raise ValueError(f"scenes_per_shard must be ≥ 1, got {self.scenes_per_shard}")
+        if self.n_objects is not None and self.n_objects < 1:
+            raise ValueError(f"n_objects must be ≥ 1 or None, got {self.n_objects}")
+        if self.depth_noise not in ("dex", "none"):
+            raise ValueError(f"depth_noise must be 'dex' or 'none', got {self.depth_noise!r}")
+        if self.split not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
+
+    @property
+    def num_shards(self) -> int:
+        return -(-self.scenes // self.scenes_per_shard)
+
+    def shard_scenes(self, k: int) -> range:
+        return range(k * self.scenes_per_shard, min(self.scenes, (k + 1) * self.scenes_per_shard))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def scene_rng(seed: int, index: int, attempt: int = 0) -> np.random.Generator:
+    """The random stream of scene ``index`` (``attempt`` > 0 when a scene had to be redrawn)."""
+    key = (index,) if attempt == 0 else (index, attempt)
+    return np.random.default_rng(np.random.SeedSequence(seed, spawn_key=key))
+
+
+class SceneSimulator:
+    """A worker's long-lived simulator: one pybullet world reused for every scene it makes."""
+
+    def __init__(self, config: SimulationConfig, proposal: Proposal | None = None,
+                 gui: bool = False) -> None:
+        from sbi_grasp.sim.assets import object_set
+        from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise
+        from sbi_grasp.sim.gripper import GraspSimulator
+        from sbi_grasp.sim.world import World
+
+        self.config = config
+        self.proposal = proposal or proposal_from_name(config.proposal)
+        self.objects = object_set(config.objects, split=config.split)
+        self.intrinsics = CameraIntrinsics()
+        self.noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
+        self.world = World(gui=gui)
+        self._grasp_simulator_cls = GraspSimulator
+
+    def close(self) -> None:
+        self.world.close()
+
+    def observe(self, rng: np.random.Generator):
+        """Build a scene and observe it: returns ``(scene, points, T_world_cam)``."""
+        from sbi_grasp.perception import point_cloud
+        from sbi_grasp.sim.camera import render_depth, sample_viewpoint
+        from sbi_grasp.sim.scene import build_scene
+
+        self.world.reset()
+        scene = build_scene(self.world, self.objects, rng, n_objects=self.config.n_objects)
+        T_world_cam = sample_viewpoint(rng)
+        depth = render_depth(self.world, self.intrinsics, T_world_cam)
+        depth = self.noise.apply(depth, np.random.default_rng(scene.latent.noise_seed))
+        points = point_cloud(depth, self.intrinsics.K, T_world_cam, rng=rng)
+        return scene, points, T_world_cam
+
+    def simulate_scene(self, index: int) -> dict[str, Any]:
+        """Simulate scene ``index`` of the dataset; one record of the shard schema."""
+        from sbi_grasp.perception import occupancy_samples
+
+        cfg = self.config
+        for attempt in range(_MAX_SCENE_RETRIES):
+            rng = scene_rng(cfg.seed, index, attempt)
+            try:
+                scene, points, T_world_cam = self.observe(rng)
+            except ValueError as err:  # no object visible or no object placed: redraw the scene
+                if "no points" in str(err) or "no object" in str(err):
+                    continue
+                raise
+            break
+        else:
+            raise RuntimeError(f"scene {index}: no observable scene in {_MAX_SCENE_RETRIES} draws")
+        occ_points, occ_labels = occupancy_samples(
+            scene.posed_meshes(), rng, num_uniform=cfg.occupancy_uniform,
+            num_surface=cfg.occupancy_surface)
+        grasps = np.asarray(self.proposal.sample(points, cfg.grasps_per_scene, rng), np.float64)
+        outcomes = self._execute(scene, grasps)
+        return {
+            "scene_index": index, "points": points, "T_world_cam": T_world_cam,
+            "K": self.intrinsics.K, "grasps": grasps, "success": outcomes.success,
+            "reason": outcomes.reason, "occ_points": occ_points, "occ_labels": occ_labels,
+            "latent": json.dumps(scene.latent.to_dict()),
+        }
+
+    def _execute(self, scene, grasps: np.ndarray):
+        z = scene.latent
+        sim = self._grasp_simulator_cls(self.world)
+        return sim.execute(grasps, scene.object_ids, finger_force=z.finger_force,
+                           lateral_friction=z.lateral_friction,
+                           spinning_friction=z.spinning_friction)
+
+    def simulate_shard(self, k: int, root: str | Path) -> Path:
+        """Simulate the scenes of shard ``k`` and write it atomically under ``root``."""
+        from sbi_grasp.sim.gripper import REASONS
+
+        records = [self.simulate_scene(i) for i in self.config.shard_scenes(k)]
+        stacked = {name: [r[name] for r in records] for name in records[0]}
+        return write_shard(shard_path(root, k), stacked, REASONS,
+                           attrs={"config": self.config.to_dict()})
+
+
+def _write_manifest(root: Path, config: SimulationConfig, proposal: Proposal) -> None:
+    manifest = {"config": config.to_dict(), "proposal": getattr(proposal, "name", "custom")}
+    path = root / "dataset.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old != manifest:
+            diffs = sorted(k for k in set(old["config"]) | set(manifest["config"])
+                           if old["config"].get(k) != manifest["config"].get(k))
+            if old.get("proposal") != manifest["proposal"]:
+                diffs.append("proposal")
+            raise DatasetMismatchError(
+                f"{root} already holds a dataset made with another configuration (differs in "
+                f"{diffs}); choose another --out or delete it")
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path)
+
+
+def simulate(config: SimulationConfig, out: str | Path, *, proposal: Proposal | None = None,
+             executor=None, progress: bool = True) -> Path:
+    """Generate (or finish) the dataset ``config`` describes under ``out``.
+
+    Shards already present and valid are kept; missing or corrupted ones are (re)generated. A
+    killed run restarted with the same arguments therefore completes the same dataset.
+
+    Args:
+        config: the dataset's configuration.
+        out: output folder (created).
+        proposal: a proposal object; ``None`` uses ``config.proposal``.
+        executor: where shards are simulated (:mod:`sbi_grasp.data.executors`); ``None`` runs
+            them in this process.
+        progress: show a progress bar (scenes, rate and ETA).
+    """
+    from tqdm.auto import tqdm
+
+    from sbi_grasp.data.executors import SerialExecutor
+
+    root = Path(out)
+    root.mkdir(parents=True, exist_ok=True)
+    proposal = proposal or proposal_from_name(config.proposal)
+    _write_manifest(root, config, proposal)
+    for stale in root.glob("*.tmp"):
+        stale.unlink()
+    todo = [k for k in range(config.num_shards) if not shard_is_valid(shard_path(root, k))]
+    executor = executor or SerialExecutor()
+    done_scenes = config.scenes - sum(len(config.shard_scenes(k)) for k in todo)
+    with tqdm(total=config.scenes, initial=done_scenes, unit="scene", disable=not progress,
+              desc=f"simulate {root.name}") as bar:
+        for k in executor.run_shards(config, proposal, todo, root):
+            bar.update(len(config.shard_scenes(k)))
+    return root
+
+
+def load_dataset(root: str | Path) -> dict[str, np.ndarray]:
+    """Concatenate every shard of a finished dataset (scene order), verifying checksums."""
+    root = Path(root)
+    manifest_path = root / "dataset.json"
+    if not manifest_path.exists():
+        raise FileNotFoundError(f"{root} holds no dataset (no dataset.json)")
+    config = SimulationConfig(**json.loads(manifest_path.read_text())["config"])
+    parts = []
+    for k in range(config.num_shards):
+        path = shard_path(root, k)
+        if not path.exists():
+            raise FileNotFoundError(f"{path} is missing: the dataset is incomplete; rerun simulate")
+        parts.append(read_shard(path))
+    out = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]
+           if name != "reasons"}
+    out["reasons"] = parts[0]["reasons"]
+    return out
