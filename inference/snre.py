@@ -1,0 +1,338 @@
+"""Sequential neural ratio estimation for grasping (paper section III-C and V-B).
+
+``run_snre(rounds=2)`` is a short loop over public pieces:
+
+1. simulate scenes with occupancy labels and train the occupancy network (the prior's eq. 4);
+2. round t = 0, 1, ...: draw grasps from the proposal p_t (p_0 = occupancy prior × uniform
+   orientation, sampled exactly; p_t for t ≥ 1 ∝ p_0 Π_{k<t} r̂_k, sampled with GeodesicHMC),
+   simulate their outcomes, and train the ratio ensemble r̂_t on them;
+3. measure each proposal's grasp success rate on held-out scenes (the paper's Table II: uniform,
+   p_0, p_1, ..., p_rounds).
+
+Everything lands in a run directory; every step is skipped when its output already exists, and
+dataset generation resumes shard by shard, so a killed run restarted with the same call goes on
+from its last finished step. Users who outgrow the loop copy it.
+
+Run directory::
+
+    config.json                the SNREConfig
+    occupancy/data/            scenes with occupancy labels;  occupancy/net.pt
+    round-<t>/data/            grasps from p_t and outcomes;   round-<t>/ratio.pt (+ history)
+    heldout/<proposal>/        held-out scenes for Table II
+    metrics.json               per-step metrics (IoU, losses, GSR per proposal)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from inference.posterior import GraspPosterior, grasps_to_sites, load_model_module, sites_to_grasps
+
+__all__ = ["SNREConfig", "PRESETS", "RunProposal", "SNREResult", "run_snre", "load_run"]
+
+
+@dataclass(frozen=True)
+class SNREConfig:
+    """Sizes of an SNRE run. See :data:`PRESETS` for the three standard sizes."""
+
+    model: str = "packed_6dof"
+    objects: str | None = None
+    seed: int = 0
+    n_objects: int | None = None
+    occupancy_scenes: int = 8
+    occupancy_epochs: int = 5
+    occupancy_batch: int = 8
+    scenes_per_round: int = 8
+    grasps_per_scene: int = 64
+    members: int = 2
+    epochs: int = 3
+    batch_size: int = 512
+    patience: int = 5
+    loss: str = "nre"
+    heldout_scenes: int = 4
+    heldout_grasps: int = 64
+    hmc_chains: int = 32
+    hmc_warmup: int = 30
+    hmc_steps: int = 6
+    scenes_per_shard: int = 4
+    workers: int = 1
+    ray_address: str | None = None
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name in ("occupancy_scenes", "scenes_per_round", "grasps_per_scene", "members",
+                     "epochs", "heldout_scenes", "heldout_grasps", "hmc_chains",
+                     "occupancy_epochs", "scenes_per_shard", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        if self.loss not in ("nre", "bnre"):
+            raise ValueError(f"loss must be 'nre' or 'bnre', got {self.loss!r}")
+        load_model_module(self.model)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Tests and CI: a couple of minutes on 2 cores.
+    "smoke": dict(occupancy_scenes=6, occupancy_epochs=3, scenes_per_round=6,
+                  grasps_per_scene=48, members=2, epochs=2, heldout_scenes=3,
+                  heldout_grasps=48, hmc_chains=16, hmc_warmup=15, hmc_steps=4),
+    # One workstation, about two hours on 2 cores.
+    "default": dict(occupancy_scenes=200, occupancy_epochs=40, scenes_per_round=300,
+                    grasps_per_scene=256, members=5, epochs=30, heldout_scenes=40,
+                    heldout_grasps=200, hmc_chains=64, hmc_warmup=60, hmc_steps=8,
+                    scenes_per_shard=10, workers=2),
+    # The paper's budget (7500 scenes × 4000 grasps per round, 5 members, 80 epochs): a cluster.
+    "paper": dict(occupancy_scenes=7500, occupancy_epochs=80, scenes_per_round=7500,
+                  grasps_per_scene=4000, members=5, epochs=80, heldout_scenes=2000,
+                  heldout_grasps=2000, hmc_chains=500, hmc_warmup=200, hmc_steps=10,
+                  scenes_per_shard=25, workers=64, ray_address="auto"),
+}
+
+
+class RunProposal:
+    """The proposal p_t of a run: p_0 with no ratios, else p_0 Π_{k<t} r̂_k by GeodesicHMC.
+
+    Picklable (it holds paths; networks are loaded lazily in each worker).
+    """
+
+    def __init__(self, run_dir: str | Path, rounds_used: int, config: SNREConfig) -> None:
+        self.run_dir = str(run_dir)
+        self.rounds_used = rounds_used
+        self.config = config
+        self.name = f"p{rounds_used}"
+        self._nets = None
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_nets"] = None
+        return state
+
+    def _load(self):
+        if self._nets is None:
+            from sbi_grasp.nets.checkpoint import load_checkpoint
+
+            root = Path(self.run_dir)
+            occ, _, _ = load_checkpoint(root / "occupancy" / "net.pt", kind="ConvOccupancyNet")
+            ratios = [load_checkpoint(root / f"round-{k}" / "ratio.pt", kind="RatioEnsemble")[0]
+                      for k in range(self.rounds_used)]
+            self._nets = (occ, ratios)
+        return self._nets
+
+    def posterior(self, points: np.ndarray) -> GraspPosterior:
+        occ, ratios = self._load()
+        return GraspPosterior(points, occ, ratios, model=self.config.model)
+
+    def sample(self, points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+        post = self.posterior(points)
+        seed = int(rng.integers(2**31 - 1))
+        if self.rounds_used == 0:
+            sites = post.sample_prior(n, seed=seed)
+        else:
+            chains = min(self.config.hmc_chains, n)
+            draws = math.ceil(n / chains)
+            sites = post.sample(draws, num_chains=chains, warmup_steps=self.config.hmc_warmup,
+                                num_steps=self.config.hmc_steps, seed=seed)
+            keep = torch.as_tensor(rng.permutation(draws * chains)[:n])
+            sites = {k: v[keep] for k, v in sites.items()}
+        return sites_to_grasps(sites["x"], sites["q"]).double().numpy()
+
+
+@dataclass
+class SNREResult:
+    """What :func:`run_snre` returns: every round's estimators, datasets and metrics."""
+
+    run_dir: Path
+    config: SNREConfig
+    occupancy: torch.nn.Module
+    estimators: list[torch.nn.Module]
+    datasets: dict[str, Path]
+    metrics: dict[str, Any]
+
+    def posterior(self, points, rounds: int | None = None) -> GraspPosterior:
+        """p̂_t(h | S=1, o=1, P) for a new point cloud, using the first ``rounds`` ensembles."""
+        used = self.estimators if rounds is None else self.estimators[:rounds]
+        return GraspPosterior(points, self.occupancy, used, model=self.config.model)
+
+    @property
+    def table_ii(self) -> dict[str, float]:
+        """Grasp success rate (%) of each proposal on held-out scenes."""
+        return {k: v["gsr"] * 100 for k, v in self.metrics.get("heldout", {}).items()}
+
+
+def _atomic_json(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def _simulate(config: SNREConfig, out: Path, *, scenes: int, grasps: int, proposal, seed: int,
+              split: str, progress: bool) -> Path:
+    from sbi_grasp.data.executors import executor_from_options
+    from sbi_grasp.data.generate import SimulationConfig, simulate
+
+    sim_cfg = SimulationConfig(scenes=scenes, grasps_per_scene=grasps, seed=seed,
+                               objects=config.objects, split=split, n_objects=config.n_objects,
+                               scenes_per_shard=config.scenes_per_shard,
+                               proposal=getattr(proposal, "name", "custom"))
+    return simulate(sim_cfg, out, proposal=proposal, progress=progress,
+                    executor=executor_from_options(config.workers, config.ray_address))
+
+
+def _tensors(data: dict[str, np.ndarray], dof: int):
+    points = torch.as_tensor(data["points"], dtype=torch.float32)
+    grasps = grasps_to_sites(data["grasps"], dof)
+    success = torch.as_tensor(data["success"])
+    return points, grasps, success
+
+
+def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = "runs/snre",
+             progress: bool = True, **overrides: Any) -> SNREResult:
+    """Run (or resume) SNRE for ``rounds`` rounds; returns an :class:`SNREResult`.
+
+    Args:
+        rounds: ratio ensembles to train (the paper stops at 2 and plans with p_2).
+        preset: ``smoke``, ``default`` or ``paper`` (:data:`PRESETS`).
+        run_dir: the run directory (created; reused to resume).
+        progress: progress bars.
+        **overrides: any :class:`SNREConfig` field (``model``, ``objects``, ``seed``, sizes).
+    """
+    from inference.nre import train_ensemble
+    from inference.occupancy import occupancy_iou, train_occupancy
+    from sbi_grasp.data.generate import load_dataset
+    from sbi_grasp.data.proposals import UniformProposal
+    from sbi_grasp.nets.checkpoint import load_checkpoint, save_checkpoint
+    from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
+    from sbi_grasp.nets.ratio import RatioConfig
+
+    if rounds < 0:
+        raise ValueError(f"rounds must be ≥ 0, got {rounds}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
+    unknown = set(overrides) - {f.name for f in dataclasses.fields(SNREConfig)}
+    if unknown:
+        raise TypeError(f"run_snre got unknown settings {sorted(unknown)}")
+    config = SNREConfig(**{**PRESETS[preset], **overrides})
+    module = load_model_module(config.model)
+    root = Path(run_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    cfg_path = root / "config.json"
+    if cfg_path.exists():
+        stored = json.loads(cfg_path.read_text())
+        if stored != json.loads(json.dumps(config.to_dict())):
+            diffs = sorted(k for k in stored if stored[k] != config.to_dict().get(k))
+            raise ValueError(f"{root} holds a run with another configuration (differs in "
+                             f"{diffs}); pass the same settings or another run_dir")
+    else:
+        _atomic_json(cfg_path, config.to_dict())
+    metrics_path = root / "metrics.json"
+    metrics: dict[str, Any] = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+    datasets: dict[str, Path] = {}
+    seeds = np.random.SeedSequence(config.seed).generate_state(8)
+
+    # 1. The occupancy network (the position prior, eq. 4).
+    occ_dir = root / "occupancy"
+    occ_path = occ_dir / "net.pt"
+    datasets["occupancy"] = _simulate(config, occ_dir / "data", scenes=config.occupancy_scenes,
+                                      grasps=1, proposal=UniformProposal(), seed=int(seeds[0]),
+                                      split="train", progress=progress)
+    if not occ_path.exists():
+        data = load_dataset(datasets["occupancy"])
+        torch.manual_seed(int(seeds[1]))
+        occ = ConvOccupancyNet(ConvONetConfig())
+        t0 = time.perf_counter()
+        history = train_occupancy(
+            occ, torch.as_tensor(data["points"]), torch.as_tensor(data["occ_points"]),
+            torch.as_tensor(data["occ_labels"]), epochs=config.occupancy_epochs,
+            batch_size=config.occupancy_batch, seed=int(seeds[1]), progress=progress)
+        metrics["occupancy"] = {"history": history, "seconds": time.perf_counter() - t0}
+        save_checkpoint(occ_path, occ, occ.config, extra={"run": str(root)})
+        _atomic_json(metrics_path, metrics)
+    occ, _, _ = load_checkpoint(occ_path, kind="ConvOccupancyNet")
+
+    # 2. Rounds: simulate from p_t, train r̂_t.
+    estimators = []
+    ratio_config = RatioConfig.for_occupancy(occ.config, dof=module.DOF)
+    for t in range(rounds):
+        rdir = root / f"round-{t}"
+        proposal = RunProposal(root, t, config)
+        datasets[f"round-{t}"] = _simulate(
+            config, rdir / "data", scenes=config.scenes_per_round, grasps=config.grasps_per_scene,
+            proposal=proposal, seed=int(seeds[2]) + t, split="train", progress=progress)
+        ratio_path = rdir / "ratio.pt"
+        if not ratio_path.exists():
+            data = load_dataset(datasets[f"round-{t}"])
+            points, grasps, success = _tensors(data, module.DOF)
+            t0 = time.perf_counter()
+            ensemble = train_ensemble(
+                ratio_config, occ, points, grasps, success, n_members=config.members,
+                seed=int(seeds[3]) + t, progress=progress, epochs=config.epochs,
+                batch_size=config.batch_size, patience=config.patience, loss=config.loss)
+            metrics[f"round-{t}"] = {
+                "grasps": int(success.numel()), "positives": int(success.sum()),
+                "success_rate": float(success.float().mean()),
+                "seconds": time.perf_counter() - t0,
+                "history": getattr(ensemble, "history", None)}
+            save_checkpoint(ratio_path, ensemble, ensemble.config, extra={"round": t})
+            _atomic_json(metrics_path, metrics)
+        estimators.append(load_checkpoint(ratio_path, kind="RatioEnsemble")[0])
+
+    # 3. Table II: the success rate of grasps drawn from each proposal on held-out scenes.
+    heldout = metrics.setdefault("heldout", {})
+    proposals = [("uniform", UniformProposal())] + [
+        (f"p{t}", RunProposal(root, t, config)) for t in range(rounds + 1)]
+    for name, proposal in proposals:
+        hdir = root / "heldout" / name
+        datasets[f"heldout/{name}"] = _simulate(
+            config, hdir, scenes=config.heldout_scenes, grasps=config.heldout_grasps,
+            proposal=proposal, seed=int(seeds[4]), split="test", progress=progress)
+        if name not in heldout:
+            data = load_dataset(hdir)
+            per_scene = data["success"].mean(1)
+            heldout[name] = {"gsr": float(data["success"].mean()),
+                             "per_scene_success": per_scene.tolist(),
+                             "reasons": np.bincount(data["reason"].ravel(),
+                                                    minlength=len(data["reasons"])).tolist(),
+                             "reason_names": list(data["reasons"])}
+            _atomic_json(metrics_path, metrics)
+    if "iou_heldout" not in metrics.get("occupancy", {}):
+        data = load_dataset(root / "heldout" / "uniform")
+        iou = occupancy_iou(occ, torch.as_tensor(data["points"]),
+                            torch.as_tensor(data["occ_points"]),
+                            torch.as_tensor(data["occ_labels"]))
+        metrics.setdefault("occupancy", {})["iou_heldout"] = float(iou)
+        _atomic_json(metrics_path, metrics)
+    return SNREResult(root, config, occ, estimators, datasets, metrics)
+
+
+def load_run(run_dir: str | Path) -> SNREResult:
+    """Load a finished (or partly finished) run's networks and metrics without running anything."""
+    from sbi_grasp.nets.checkpoint import load_checkpoint
+
+    root = Path(run_dir)
+    cfg_path = root / "config.json"
+    if not cfg_path.exists():
+        raise FileNotFoundError(f"{root} is not an SNRE run directory (no config.json)")
+    config = SNREConfig(**json.loads(cfg_path.read_text()))
+    occ, _, _ = load_checkpoint(root / "occupancy" / "net.pt", kind="ConvOccupancyNet")
+    estimators = []
+    t = 0
+    while (root / f"round-{t}" / "ratio.pt").exists():
+        estimators.append(load_checkpoint(root / f"round-{t}" / "ratio.pt",
+                                          kind="RatioEnsemble")[0])
+        t += 1
+    metrics_path = root / "metrics.json"
+    metrics = json.loads(metrics_path.read_text()) if metrics_path.exists() else {}
+    datasets = {p.parent.name: p for p in root.glob("*/data")}
+    return SNREResult(root, config, occ, estimators, datasets, metrics)
