@@ -1,0 +1,380 @@
+r"""From depth images to point clouds in F_S, and occupancy labels for the occupancy network.
+
+Observation (paper section II-B, eq. 19): ``P = f(I, T_WC, K)``, a cloud of exactly 2048 points
+in the workspace frame F_S. A valid pixel ``(u, v)`` with depth ``Z > 0`` back-projects to
+
+.. math::
+
+    p_C = Z \, K^{-1} (u, v, 1)^T = \left( \frac{(u - c_x) Z}{f_x},\ \frac{(v - c_y) Z}{f_y},\ Z
+    \right), \qquad p_S = R_{WC}\, p_C + t_{WC},
+
+(the world frame is F_S; pixel centres are at integer ``(u, v)``, as in
+:mod:`sbi_grasp.sim.camera`). The paper's "segmentation model" (Fig. 3), which keeps the pixels
+that belong to objects, is the geometric segmentation of :func:`object_points`: keep the points
+inside the workspace cube and drop the table, ``z <= table_height + margin``. The survivors are
+resampled to exactly ``num_points`` (:func:`point_cloud`).
+
+Occupancy (the label ``o`` of eq. 4): a point is occupied when it lies inside any object. Labels
+come from the posed object meshes: for a watertight mesh, ray parity (an odd number of surface
+crossings along a ray; both directions are cast with Embree, and where they disagree the
+generalised winding number decides; a watertight mesh of several components, such as an
+overlapping convex decomposition, is the union of its components); for a mesh that is not
+watertight, the generalised winding number (Jacobson et al. 2013)
+
+.. math::
+
+    w(p) = \frac{1}{4 \pi} \sum_{f} Ω_f(p), \qquad
+    \tan \frac{Ω_f}{2} = \frac{a \cdot (b \times c)}
+        {|a||b||c| + (a \cdot b)|c| + (a \cdot c)|b| + (b \cdot c)|a|},
+
+with ``a, b, c`` the triangle's vertices minus ``p``; ``p`` is inside when ``w(p) >= 1/2``. For a
+closed, consistently oriented surface ``w`` is exactly 1 inside and 0 outside, even when the
+mesh's vertices are not merged; for a surface with holes it degrades gracefully.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+import trimesh
+
+from sbi_grasp.geometry import Workspace
+
+__all__ = [
+    "depth_to_points",
+    "object_points",
+    "resample_points",
+    "point_cloud",
+    "check_point_cloud",
+    "occupancy_labels",
+    "winding_number",
+    "sample_surface",
+    "occupancy_samples",
+]
+
+_WORKSPACE = Workspace()
+#: Number of (point, triangle) pairs evaluated at once by :func:`winding_number`.
+_WINDING_CHUNK = 500_000
+
+
+def _check_rng(rng: Any) -> None:
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
+
+
+def _check_points(points: Any, name: str = "points") -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (M, 3), got {p.shape}")
+    if not np.isfinite(p).all():
+        raise ValueError(f"{name} contain NaN or infinite values")
+    return p
+
+
+def depth_to_points(depth: np.ndarray, K: Any, T_world_cam: Any) -> np.ndarray:
+    """Back-project the valid pixels of a depth image into world (F_S) coordinates.
+
+    Args:
+        depth: ``(H, W)`` z-depth in metres, 0 (or non-finite) for invalid pixels.
+        K: intrinsic matrix ``(3, 3)``.
+        T_world_cam: camera pose ``(4, 4)`` (OpenCV camera frame).
+
+    Returns:
+        ``(M, 3)`` float64, one point per valid pixel, in row-major pixel order.
+    """
+    if not isinstance(depth, np.ndarray) or depth.ndim != 2:
+        raise ValueError(f"depth must be an (H, W) numpy array, got "
+                         f"{getattr(depth, 'shape', type(depth).__name__)}")
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all():
+        raise ValueError(f"K must be a finite 3 x 3 matrix, got shape {K.shape}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0) or not np.allclose(K[2], [0.0, 0.0, 1.0]):
+        raise ValueError("K must have positive focal lengths and last row (0, 0, 1)")
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    if T.shape != (4, 4) or not np.isfinite(T).all():
+        raise ValueError(f"T_world_cam must be a finite 4 x 4 matrix, got shape {T.shape}")
+    d = depth.astype(np.float64, copy=False)
+    v, u = np.nonzero(np.isfinite(d) & (d > 0))
+    z = d[v, u]
+    fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    y = (v - cy) * z / fy
+    x = ((u - cx) * z - skew * y) / fx
+    # Written out per component: a BLAS (M, 3) @ (3, 3) product is slower and thread-bound.
+    R, t = T[:3, :3], T[:3, 3]
+    return np.stack([R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i] for i in range(3)], axis=-1)
+
+
+def object_points(points: Any, workspace: Workspace = _WORKSPACE,
+                  table_margin: float = 0.005) -> np.ndarray:
+    """Geometric segmentation: the points of ``points: (M, 3)`` that belong to objects.
+
+    Keeps the points inside the workspace cube whose height is above the table top by more than
+    ``table_margin`` (the paper's segmentation model). Returns ``(M', 3)``.
+    """
+    p = _check_points(points)
+    if not (math.isfinite(table_margin) and table_margin >= 0):
+        raise ValueError(f"table_margin must be a non-negative number, got {table_margin}")
+    keep = workspace.contains(p) & (p[:, 2] > workspace.table_height + table_margin)
+    return p[keep]
+
+
+def resample_points(points: Any, num_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Resample ``points: (M, 3)`` to exactly ``num_points`` rows, in random order.
+
+    With ``M >= num_points`` a subset without replacement; with fewer, every point once plus
+    ``num_points - M`` drawn with replacement.
+    """
+    _check_rng(rng)
+    p = _check_points(points)
+    if isinstance(num_points, bool) or not isinstance(num_points, int | np.integer):
+        raise TypeError(f"num_points must be an integer, got {type(num_points).__name__}")
+    if num_points < 1:
+        raise ValueError(f"num_points must be positive, got {num_points}")
+    m = len(p)
+    if m == 0:
+        raise ValueError("cannot resample: there are no points")
+    if m >= num_points:
+        idx = rng.choice(m, size=num_points, replace=False)
+    else:
+        idx = np.concatenate([np.arange(m), rng.integers(0, m, size=num_points - m)])
+        rng.shuffle(idx)
+    return p[idx]
+
+
+def point_cloud(depth: np.ndarray, K: Any, T_world_cam: Any, rng: np.random.Generator,
+                workspace: Workspace = _WORKSPACE, num_points: int = 2048,
+                table_margin: float = 0.005) -> np.ndarray:
+    """The observation ``P = f(I, T_WC, K)`` (eq. 19): object points in F_S, exactly sized.
+
+    Back-projects the valid pixels (:func:`depth_to_points`), segments the objects by removing
+    everything outside the workspace and the table (:func:`object_points`), and resamples to
+    ``num_points`` (:func:`resample_points`).
+
+    Args:
+        depth: ``(H, W)`` depth image in metres (0 = invalid).
+        K: intrinsic matrix ``(3, 3)``.
+        T_world_cam: camera pose ``(4, 4)``.
+        rng: random generator for the resampling.
+        workspace: the workspace cube.
+        num_points: size of the returned cloud.
+        table_margin: points up to this height above the table top count as table, metres.
+
+    Returns:
+        ``(num_points, 3)`` float32 in F_S.
+
+    Raises:
+        ValueError: when no object point remains (e.g. an empty table).
+    """
+    _check_rng(rng)
+    pts = object_points(depth_to_points(depth, K, T_world_cam), workspace, table_margin)
+    if len(pts) == 0:
+        raise ValueError("point cloud has no points: no valid depth pixel lies inside the "
+                         f"workspace above the table (z > {workspace.table_height} + "
+                         f"{table_margin}); is the table empty or the camera looking away?")
+    return resample_points(pts, num_points, rng).astype(np.float32)
+
+
+def check_point_cloud(P: Any, workspace: Workspace = _WORKSPACE, margin: float = 0.05, *,
+                      num_points: int | None = None, name: str = "point cloud") -> None:
+    """Validate a point cloud ``P: (N, 3)`` or a batch ``(B, N, 3)``; raise ``ValueError``.
+
+    Checks the shape (``N >= 1``, and ``N == num_points`` when given), finiteness, and that no
+    point lies farther than ``margin`` outside the workspace cube. Accepts numpy arrays and
+    torch tensors.
+    """
+    if isinstance(P, torch.Tensor):
+        a = P.detach().cpu().numpy()
+    elif isinstance(P, np.ndarray):
+        a = P
+    else:
+        raise TypeError(f"{name} must be a numpy array or torch tensor, got {type(P).__name__}")
+    if a.ndim not in (2, 3) or a.shape[-1] != 3 or a.shape[-2] < 1 or 0 in a.shape:
+        raise ValueError(f"{name} must have shape (N, 3) or (B, N, 3) with N >= 1, "
+                         f"got {tuple(a.shape)}")
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise TypeError(f"{name} must hold real numbers, got dtype {a.dtype}")
+    if num_points is not None and a.shape[-2] != num_points:
+        raise ValueError(f"{name} must have {num_points} points, got {a.shape[-2]}")
+    finite = np.isfinite(a)
+    if not finite.all():
+        raise ValueError(f"{name} contains NaN or infinite values "
+                         f"({int((~finite.all(-1)).sum())} points)")
+    outside = ~workspace.contains(a, atol=margin)
+    if outside.any():
+        first = np.argwhere(outside)[0]
+        raise ValueError(f"{name}: {int(outside.sum())} points lie more than {margin} m outside "
+                         f"the workspace [0, {workspace.size}]^3, e.g. point {tuple(first)} = "
+                         f"{a[tuple(first)].round(4).tolist()}")
+
+
+def _check_meshes(meshes: Any) -> list[trimesh.Trimesh]:
+    if isinstance(meshes, trimesh.Trimesh):
+        raise TypeError("meshes must be a sequence of trimesh.Trimesh; wrap a single mesh in a "
+                        "list")
+    meshes = list(meshes)
+    for i, m in enumerate(meshes):
+        if not isinstance(m, trimesh.Trimesh):
+            raise TypeError(f"meshes[{i}] must be a trimesh.Trimesh, got {type(m).__name__}")
+        if len(m.faces) == 0:
+            raise ValueError(f"meshes[{i}] has no faces")
+    return meshes
+
+
+def winding_number(mesh: trimesh.Trimesh, points: Any) -> np.ndarray:
+    """Generalised winding number of ``mesh`` at ``points: (M, 3)`` → ``(M,)`` float64.
+
+    Exact up to rounding (1 inside, 0 outside) for closed, consistently oriented surfaces;
+    vectorised over (point, triangle) pairs in chunks.
+    """
+    p = _check_points(points)
+    tri = np.asarray(mesh.triangles, dtype=np.float64)  # (F, 3, 3)
+    out = np.zeros(len(p))
+    step = max(1, _WINDING_CHUNK // len(tri))
+    for s in range(0, len(p), step):
+        q = p[s:s + step]
+        # Vertex coordinates relative to the points, each (m, F).
+        a, b, c = ([tri[None, :, k, i] - q[:, i, None] for i in range(3)] for k in range(3))
+        la = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        lb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        lc = np.sqrt(c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+        det = (a[0] * (b[1] * c[2] - b[2] * c[1]) + a[1] * (b[2] * c[0] - b[0] * c[2])
+               + a[2] * (b[0] * c[1] - b[1] * c[0]))
+        ab = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+        ac = a[0] * c[0] + a[1] * c[1] + a[2] * c[2]
+        bc = b[0] * c[0] + b[1] * c[1] + b[2] * c[2]
+        den = la * lb * lc + ab * lc + ac * lb + bc * la
+        out[s:s + step] = np.arctan2(det, den).sum(-1) / (2 * np.pi)
+    return out
+
+
+def _ray_parity(mesh: trimesh.Trimesh, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Parity of surface crossings forwards and backwards along one fixed direction."""
+    direction = np.array([0.4395064455, 0.617598629942, 0.652231566745])
+    m = len(points)
+    origins = np.concatenate([points, points])
+    dirs = np.concatenate([np.tile(direction, (m, 1)), np.tile(-direction, (m, 1))])
+    _, index_ray, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+    hits = np.bincount(index_ray, minlength=2 * m).reshape(2, m)
+    return hits[0] % 2 == 1, hits[1] % 2 == 1
+
+
+def _solid_contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    inside = np.zeros(len(points), dtype=bool)
+    lo, hi = mesh.bounds
+    near = np.all((points >= lo) & (points <= hi), axis=-1)
+    if not near.any():
+        return inside
+    q = points[near]
+    if mesh.is_watertight:
+        forward, backward = _ray_parity(mesh, q)
+        result = forward.copy()
+        ambiguous = forward != backward
+        if ambiguous.any():
+            result[ambiguous] = winding_number(mesh, q[ambiguous]) >= 0.5
+    else:
+        result = winding_number(mesh, q) >= 0.5
+    inside[near] = result
+    return inside
+
+
+def _mesh_contains(mesh: trimesh.Trimesh, points: np.ndarray) -> np.ndarray:
+    if mesh.is_watertight and mesh.body_count > 1:
+        # Ray parity is wrong where closed components overlap (e.g. convex decompositions):
+        # treat every component as a solid and take the union.
+        inside = np.zeros(len(points), dtype=bool)
+        for part in mesh.split(only_watertight=False):
+            todo = ~inside
+            inside[todo] = _solid_contains(part, points[todo])
+        return inside
+    return _solid_contains(mesh, points)
+
+
+def occupancy_labels(meshes: Sequence[trimesh.Trimesh], points: Any) -> np.ndarray:
+    """Occupancy ``o`` of ``points: (M, 3)``: inside any of the ``meshes`` → ``(M,)`` bool.
+
+    Meshes are posed in F_S. Watertight meshes use Embree ray parity (winding number where the
+    two ray directions disagree); a watertight mesh of several connected components (e.g. a
+    convex decomposition whose parts overlap) is the union of its components, each a solid;
+    other meshes use the generalised winding number (:func:`winding_number`, ``w >= 1/2``).
+    Every test is restricted to the points inside the mesh's bounding box.
+    """
+    meshes = _check_meshes(meshes)
+    p = _check_points(points)
+    occupied = np.zeros(len(p), dtype=bool)
+    for mesh in meshes:
+        todo = ~occupied
+        if todo.any():
+            occupied[todo] = _mesh_contains(mesh, p[todo])
+    return occupied
+
+
+def sample_surface(meshes: Sequence[trimesh.Trimesh], count: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """``count`` points uniform over the union of the meshes' surfaces (by area) → ``(count, 3)``.
+
+    A face is drawn with probability proportional to its area, then a point uniformly inside it
+    (``r1, r2 ~ U(0, 1)``, barycentric ``(1 - √r1, √r1 (1 - r2), √r1 r2)``).
+    """
+    _check_rng(rng)
+    meshes = _check_meshes(meshes)
+    if not meshes:
+        raise ValueError("cannot sample surface points: no meshes given")
+    tri = np.concatenate([np.asarray(m.triangles, dtype=np.float64) for m in meshes])
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=-1)
+    total = area.sum()
+    if not total > 0:
+        raise ValueError("cannot sample surface points: the meshes have zero area")
+    face = rng.choice(len(tri), size=count, p=area / total)
+    r1 = np.sqrt(rng.random(count))
+    r2 = rng.random(count)
+    t = tri[face]
+    return ((1 - r1)[:, None] * t[:, 0] + (r1 * (1 - r2))[:, None] * t[:, 1]
+            + (r1 * r2)[:, None] * t[:, 2])
+
+
+def occupancy_samples(meshes: Sequence[trimesh.Trimesh], rng: np.random.Generator,
+                      workspace: Workspace = _WORKSPACE, num_uniform: int = 2048,
+                      num_surface: int = 2048, surface_sigma: float = 0.01
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Training points and labels for the occupancy network of one scene.
+
+    ``num_uniform`` points uniform in the workspace cube, then ``num_surface`` points near the
+    object surfaces: a surface sample (:func:`sample_surface`) plus an isotropic Gaussian offset
+    ``N(0, surface_sigma² I)``, clipped into the cube. Labels by :func:`occupancy_labels`.
+
+    Args:
+        meshes: the object meshes, posed in F_S.
+        rng: the random generator.
+        workspace: the workspace cube.
+        num_uniform: number of uniform points.
+        num_surface: number of near-surface points (requires at least one mesh when > 0).
+        surface_sigma: standard deviation of the offsets from the surface, metres.
+
+    Returns:
+        ``points: (num_uniform + num_surface, 3)`` float32, uniform points first, and
+        ``labels: (num_uniform + num_surface,)`` bool (True = inside an object).
+    """
+    _check_rng(rng)
+    meshes = _check_meshes(meshes)
+    for name, value in (("num_uniform", num_uniform), ("num_surface", num_surface)):
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+        if value < 0:
+            raise ValueError(f"{name} must be non-negative, got {value}")
+    if num_uniform + num_surface == 0:
+        raise ValueError("occupancy_samples: num_uniform + num_surface must be positive")
+    if not (math.isfinite(surface_sigma) and surface_sigma >= 0):
+        raise ValueError(f"surface_sigma must be a non-negative number, got {surface_sigma}")
+    uniform = rng.uniform(0.0, workspace.size, size=(num_uniform, 3))
+    if num_surface > 0:
+        near = sample_surface(meshes, num_surface, rng)
+        near = near + rng.normal(0.0, surface_sigma, size=near.shape)
+        near = np.clip(near, 0.0, workspace.size)
+    else:
+        near = np.zeros((0, 3))
+    points = np.concatenate([uniform, near]).astype(np.float32)
+    return points, occupancy_labels(meshes, points)
