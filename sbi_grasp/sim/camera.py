@@ -57,6 +57,7 @@ __all__ = [
     "camera_on_sphere",
     "sample_viewpoint",
     "render_depth",
+    "render_rgb",
     "DepthNoise",
     "NoNoise",
     "DexNoise",
@@ -461,3 +462,15 @@ class DexNoise:
         out[~valid] = 0.0
         return out.astype(np.float32)
 
+
+
+def render_rgb(world_or_client: Any, intrinsics: CameraIntrinsics, T_world_cam: Any,
+               ) -> np.ndarray:
+    """Render the colour image ``(H, W, 3)`` uint8 seen by the same camera (for figures)."""
+    client = _client(world_or_client)
+    T = _check_pose(T_world_cam)
+    W, H = intrinsics.width, intrinsics.height
+    _, _, rgba, _, _ = client.getCameraImage(
+        W, H, viewMatrix=_view_matrix(T), projectionMatrix=_projection_matrix(intrinsics),
+        renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK)
+    return np.asarray(rgba, dtype=np.uint8).reshape(H, W, 4)[..., :3]
