@@ -1,0 +1,122 @@
+"""Grasp planners built on a trained run, for ``sbi-grasp plan`` and the clutter-removal harness.
+
+Every planner has ``plan(points, rng) -> grasps (K, 7)`` ranked best first (the protocol of
+:mod:`sbi_grasp.evaluation`), and records its last result in ``last``.
+
+* :class:`MapPlanner` — the paper's planner: the MAP of p̂(h | S=1, o=1, P) by Riemannian
+  gradient ascent from the best prior candidates (eqs. 12-16); the refined candidates follow
+  the MAP in the ranking, so a caller that must skip one (unreachable, say) walks down the list.
+* :class:`PosteriorSamplePlanner` — a grasp drawn from the posterior by GeodesicHMC.
+* :class:`BestOfProposalPlanner` — no gradient steps: the candidates of a proposal (uniform, or
+  p_0) ranked by the posterior density; a baseline.
+* :class:`HeuristicPlanner` — the top-down heuristic on the point cloud, no learning at all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from inference.posterior import GraspPosterior, sites_to_grasps
+from sbi_grasp.geometry import Workspace, random_quat
+
+__all__ = ["MapPlanner", "PosteriorSamplePlanner", "BestOfProposalPlanner", "HeuristicPlanner"]
+
+
+class _PosteriorPlanner:
+    def __init__(self, occupancy, ratios: Sequence[torch.nn.Module], model: str) -> None:
+        self.occupancy = occupancy
+        self.ratios = list(ratios)
+        self.model = model
+        self.last: dict = {}
+
+    def posterior(self, points: np.ndarray) -> GraspPosterior:
+        return GraspPosterior(points, self.occupancy, self.ratios, model=self.model)
+
+
+class MapPlanner(_PosteriorPlanner):
+    """MAP grasp and its refined runners-up (``num_candidates`` / ``top_k`` / ``num_steps``)."""
+
+    def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
+                 num_candidates: int = 1800, top_k: int = 20, num_steps: int = 100,
+                 name: str | None = None) -> None:
+        super().__init__(occupancy, ratios, model)
+        self.num_candidates, self.top_k, self.num_steps = num_candidates, top_k, num_steps
+        self.name = name or f"MAP ({model})"
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        post = self.posterior(points)
+        res = post.map(num_candidates=self.num_candidates, top_k=self.top_k,
+                       num_steps=self.num_steps, seed=int(rng.integers(2**31 - 1)),
+                       return_all=True)
+        self.last = res
+        return res["grasps"].double().numpy()
+
+
+class PosteriorSamplePlanner(_PosteriorPlanner):
+    """One grasp drawn from the posterior (GeodesicHMC, several chains, last draw of one)."""
+
+    def __init__(self, occupancy, ratios, model: str = "packed_6dof", *, num_chains: int = 16,
+                 warmup_steps: int = 50, name: str | None = None) -> None:
+        super().__init__(occupancy, ratios, model)
+        self.num_chains, self.warmup_steps = num_chains, warmup_steps
+        self.name = name or f"posterior sample ({model})"
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        post = self.posterior(points)
+        sites = post.sample(1, num_chains=self.num_chains, warmup_steps=self.warmup_steps,
+                            seed=int(rng.integers(2**31 - 1)))
+        grasps = sites_to_grasps(sites["x"], sites["q"])
+        self.last = sites
+        return grasps[rng.permutation(len(grasps))].double().numpy()
+
+
+class BestOfProposalPlanner(_PosteriorPlanner):
+    """Candidates from ``proposal`` (``uniform`` or ``p0``) ranked by the posterior density."""
+
+    def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
+                 proposal: str = "p0", num_candidates: int = 1800, top_k: int = 20,
+                 name: str | None = None) -> None:
+        if proposal not in ("uniform", "p0"):
+            raise ValueError(f"proposal must be 'uniform' or 'p0', got {proposal!r}")
+        super().__init__(occupancy, ratios, model)
+        self.proposal, self.num_candidates, self.top_k = proposal, num_candidates, top_k
+        self.name = name or f"best of {proposal} ({model})"
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        post = self.posterior(points)
+        n = self.num_candidates
+        if self.proposal == "p0":
+            sites = post.sample_prior(n, seed=int(rng.integers(2**31 - 1)))
+        else:
+            ws = Workspace()
+            x = torch.as_tensor(rng.uniform(0, ws.size, (n, 3)), dtype=torch.float32)
+            if post.dof == 6:
+                q = torch.as_tensor(random_quat(n, rng), dtype=torch.float32)
+            else:
+                th = rng.uniform(0, 2 * np.pi, n)
+                q = torch.as_tensor(np.stack([np.cos(th), np.sin(th)], -1), dtype=torch.float32)
+            sites = {"x": x, "q": q}
+        with torch.no_grad():
+            lp = post.log_prob(sites["x"], sites["q"])
+        order = torch.argsort(lp, descending=True)[: self.top_k]
+        order = order[torch.isfinite(lp[order])]
+        self.last = {"log_probs": lp[order]}
+        return sites_to_grasps(sites["x"][order], sites["q"][order]).double().numpy()
+
+
+class HeuristicPlanner:
+    """The top-down heuristic of :mod:`sbi_grasp.heuristic` (tallest cluster first)."""
+
+    name = "top-down heuristic"
+
+    def __init__(self) -> None:
+        self.last: dict = {}
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        from sbi_grasp.heuristic import top_down_candidates
+
+        return top_down_candidates(points)
+
