@@ -1,0 +1,135 @@
+"""map_estimate: known maxima on R^3 × S^3, monotone refinement, boxes, ranking, bad input."""
+
+import math
+
+import pyro
+import pyro.distributions as dist
+import pytest
+import torch
+
+from inference.map import map_estimate
+from models.sphere import UniformSphere, VonMisesFisher
+
+torch.set_num_threads(1)
+
+M = torch.tensor([0.10, 0.15, 0.20])
+S = torch.tensor([0.01, 0.02, 0.03])
+MU = torch.tensor([0.0, 0.6, 0.0, 0.8])
+LO, HI = torch.zeros(3), torch.full((3,), 0.3)
+
+
+def log_density(x, q):
+    """The test model's log joint, written out independently of Pyro: ``(n, 3), (n, 4) → (n,)``."""
+    box = -3 * math.log(0.3) + 0.0 * x.sum(-1)
+    sphere = -math.log(2 * math.pi**2)
+    gauss = torch.distributions.Normal(M, S).log_prob(x).sum(-1)
+    return box + sphere + gauss + 30.0 * (q @ MU) ** 2
+
+
+def model():
+    # Box prior × uniform S^3 × a factor with maxima at x = M, q = ±MU (sign-symmetric like a
+    # rotation-valued ratio).
+    x = pyro.sample("x", dist.Uniform(LO, HI).to_event(1))
+    q = pyro.sample("q", UniformSphere(4))
+    pyro.factor("ratio", torch.distributions.Normal(M, S).log_prob(x).sum(-1)
+                + 30.0 * (q @ MU) ** 2)
+
+
+def test_finds_known_maximum_up_to_sign():
+    out = map_estimate(model, seed=0)
+    assert set(out) == {"x", "q", "log_prob"}
+    assert out["x"].shape == (3,) and out["q"].shape == (4,)
+    # Position within 1 mm (a tenth of the narrowest scale), orientation within 1 degree of ±MU.
+    assert (out["x"] - M).abs().max() < 1e-3
+    angle = torch.acos((out["q"] @ MU).abs().clamp(max=1.0))
+    assert angle < math.radians(1.0)
+    assert abs(float(out["q"].norm()) - 1) < 1e-5
+    best = float(log_density(M[None], MU[None])[0])
+    assert float(out["log_prob"]) == pytest.approx(best, abs=1e-2)
+    assert float(out["log_prob"]) == pytest.approx(
+        float(log_density(out["x"][None], out["q"][None])[0]), abs=1e-4)
+
+
+def test_vmf_site_mode_is_mu():
+    # A vMF sample site has its mode at +μ only; a Gaussian sample site at its mean.
+    def vmf_model():
+        pyro.sample("x", dist.Normal(M, S).to_event(1))
+        pyro.sample("q", VonMisesFisher(MU, 20.0))
+
+    out = map_estimate(vmf_model, num_candidates=500, seed=1)
+    assert (out["x"] - M).abs().max() < 1e-3
+    assert torch.acos((out["q"] @ MU).clamp(max=1.0)) < math.radians(1.0)
+
+
+def test_refined_never_worse_than_any_start_and_sorted():
+    gen = torch.Generator().manual_seed(0)
+    n = 300
+    q = torch.randn(n, 4, generator=gen)
+    cands = {"x": torch.rand(n, 3, generator=gen) * 0.3, "q": q / q.norm(dim=-1, keepdim=True)}
+    start_lp = log_density(cands["x"], cands["q"])
+    out = map_estimate(model, candidates=cands, top_k=7, num_steps=15, return_all=True)
+    assert float(out["log_prob"]) >= float(start_lp.max()) - 1e-5
+    ref = out["refined"]
+    assert ref["x"].shape == (7, 3) and ref["q"].shape == (7, 4) and ref["log_prob"].shape == (7,)
+    assert (ref["log_prob"].diff() <= 0).all()
+    # The k-th refined candidate is at least as good as the k-th best start.
+    assert (ref["log_prob"] >= start_lp.sort(descending=True).values[:7] - 1e-5).all()
+    assert torch.allclose(ref["log_prob"], log_density(ref["x"], ref["q"]), atol=1e-4)
+    assert torch.equal(ref["x"][0], out["x"])
+    # Zero steps: plain ranking of the given candidates.
+    rank = map_estimate(model, candidates=cands, top_k=3, num_steps=0, return_all=True)
+    assert torch.allclose(rank["refined"]["log_prob"], start_lp.sort(descending=True).values[:3])
+
+
+def test_box_site_stays_inside_and_reaches_the_wall():
+    # The factor pulls x towards (0.45, 0.15, -0.1), outside the box [0, 0.3]^3: the constrained
+    # maximum is on the walls (0.3, 0.15, 0).
+    target = torch.tensor([0.45, 0.15, -0.1])
+
+    def wall_model():
+        x = pyro.sample("x", dist.Uniform(LO, HI).to_event(1))
+        pyro.factor("pull", -((x - target) ** 2).sum(-1) / (2 * 0.05**2))
+
+    out = map_estimate(wall_model, num_candidates=200, top_k=5, num_steps=100, seed=2)
+    x = out["x"]
+    assert ((x >= 0) & (x < 0.3)).all()
+    assert torch.allclose(x, torch.tensor([0.3, 0.15, 0.0]), atol=1e-3)
+    assert math.isfinite(float(out["log_prob"]))
+
+
+def test_seeded_and_global_rng_untouched():
+    state = torch.random.get_rng_state()
+    a = map_estimate(model, num_candidates=100, top_k=2, num_steps=3, seed=5)
+    assert torch.equal(state, torch.random.get_rng_state())
+    b = map_estimate(model, num_candidates=100, top_k=2, num_steps=3, seed=5)
+    assert torch.equal(a["x"], b["x"]) and torch.equal(a["q"], b["q"])
+
+
+def test_bad_inputs():
+    q = torch.nn.functional.normalize(torch.randn(4, 4), dim=-1)
+    x = torch.rand(4, 3) * 0.3
+    with pytest.raises(ValueError, match="missing"):
+        map_estimate(model, candidates={"x": x})
+    with pytest.raises(ValueError, match="shape"):
+        map_estimate(model, candidates={"x": x[:, :2], "q": q})
+    with pytest.raises(ValueError, match="unit"):
+        map_estimate(model, candidates={"x": x, "q": 2 * q})
+    with pytest.raises(ValueError, match="support"):
+        map_estimate(model, candidates={"x": x + 1.0, "q": q})
+    with pytest.raises(ValueError, match="disagree"):
+        map_estimate(model, candidates={"x": x[:3], "q": q})
+    with pytest.raises(ValueError, match="top_k"):
+        map_estimate(model, top_k=0)
+    with pytest.raises(ValueError, match="num_candidates"):
+        map_estimate(model, num_candidates=0)
+    with pytest.raises(ValueError, match="lr"):
+        map_estimate(model, lr={"y": 0.1})
+    with pytest.raises(TypeError, match="callable"):
+        map_estimate(None)
+
+    def hopeless():
+        x = pyro.sample("x", dist.Normal(0.0, 1.0))
+        pyro.factor("f", torch.full_like(x, -math.inf))
+
+    with pytest.raises(ValueError, match="every candidate"):
+        map_estimate(hopeless, num_candidates=10)
