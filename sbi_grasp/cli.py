@@ -61,3 +61,155 @@ def demo(out, seed, objects, gui) -> None:
 
     summary = run_demo(out, seed=seed, objects=objects, gui=gui)
     click.echo(summary)
+
+
+@main.command()
+@click.option("--preset", type=click.Choice(["smoke", "default", "paper"]), default="default",
+              show_default=True)
+@click.option("--rounds", type=click.IntRange(min=0), default=2, show_default=True)
+@click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="run directory (rerun the same command to resume)")
+@click.option("--model", default="packed_6dof", show_default=True,
+              help="model file in models/ (packed_6dof, topdown_4dof, or your fork)")
+@click.option("--objects", default=None, help="folder of object URDFs")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=None)
+@click.option("--ray-address", default=None)
+def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address) -> None:
+    """Train the occupancy network and SNRE rounds (inference.run_snre)."""
+    from inference.snre import run_snre
+
+    overrides = {"model": model, "objects": objects, "seed": seed}
+    if workers is not None:
+        overrides["workers"] = workers
+    if ray_address is not None:
+        overrides["ray_address"] = ray_address
+    result = run_snre(rounds=rounds, preset=preset, run_dir=run_dir, **overrides)
+    for name, gsr in result.table_ii.items():
+        click.echo(f"GSR of {name:>8}: {gsr:6.2f} %")
+    click.echo(f"run written to {result.run_dir}")
+
+
+@main.command()
+@click.argument("points_file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="run directory or shipped model folder (default: the shipped 6-DoF model)")
+@click.option("--samples", type=click.IntRange(min=0), default=256, show_default=True,
+              help="posterior samples to draw (0: MAP only)")
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="write the MAP grasp and samples to this .npz file")
+@click.option("--seed", type=int, default=0, show_default=True)
+def plan(points_file, model_dir, samples, out, seed) -> None:
+    """Plan a grasp for a point cloud (.npy of shape (N, 3) in the workspace frame)."""
+    import time
+
+    import numpy as np
+
+    from inference.models_store import load_trained
+
+    points = np.load(points_file)
+    trained = load_trained(model_dir)
+    t0 = time.perf_counter()
+    post = trained.posterior(points)
+    res = post.map(seed=seed, return_all=True)
+    t_map = time.perf_counter() - t0
+    click.echo("MAP grasp (x, q): " + " ".join(f"{v:.4f}" for v in res["grasp"].tolist()))
+    click.echo(f"log posterior {float(res['log_prob']):.3f}; planning time {t_map:.3f} s")
+    arrays = {"grasp": res["grasp"].numpy(), "ranked": res["grasps"].numpy(),
+              "plan_seconds": np.array(t_map)}
+    if samples:
+        chains = min(32, samples)
+        draws = -(-samples // chains)
+        sites = post.sample(draws, num_chains=chains, warmup_steps=60, seed=seed)
+        from inference.posterior import sites_to_grasps
+
+        arrays["samples"] = sites_to_grasps(sites["x"], sites["q"])[:samples].numpy()
+        click.echo(f"{len(arrays['samples'])} posterior samples drawn")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(out)
+        click.echo(f"written to {out}")
+
+
+_PLANNERS = ("map6", "map4", "sample6", "best-uniform", "best-p0", "heuristic")
+
+
+def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None):
+    from inference.models_store import load_trained
+    from inference.planner import (
+        BestOfProposalPlanner,
+        HeuristicPlanner,
+        MapPlanner,
+        PosteriorSamplePlanner,
+    )
+
+    if name == "heuristic":
+        return HeuristicPlanner()
+    if name == "map4":
+        t = load_trained(model_dir_4dof, model="topdown_4dof")
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
+    t = load_trained(model_dir, model="packed_6dof")
+    if name == "map6":
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
+    if name == "sample6":
+        return PosteriorSamplePlanner(t.occupancy, t.ratios, t.model,
+                                      name="posterior sample 6-DoF")
+    proposal = "uniform" if name == "best-uniform" else "p0"
+    return BestOfProposalPlanner(t.occupancy, t.ratios, t.model, proposal=proposal,
+                                 name=f"best of {proposal} (6-DoF posterior)")
+
+
+@main.command()
+@click.option("--planner", "planners", type=click.Choice(_PLANNERS), multiple=True,
+              default=("map6", "heuristic"), show_default=True)
+@click.option("--rounds", type=click.IntRange(min=1), default=100, show_default=True)
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--n-objects", type=click.IntRange(min=1), default=5, show_default=True)
+@click.option("--objects", default=None,
+              help="evaluation objects (default: $SBI_GRASP_OBJECTS, else the embedded set); "
+                   "the 'test' split is used")
+@click.option("--max-failures", type=click.IntRange(min=1), default=2, show_default=True,
+              help="consecutive failed attempts that end a round (VGN: 2; the paper: 3)")
+@click.option("--placement-attempts", type=click.IntRange(min=1), default=12, show_default=True)
+@click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None)
+@click.option("--model-dir-4dof", type=click.Path(file_okay=False, path_type=Path), default=None)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="write every round's record to this JSON file")
+def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placement_attempts,
+             model_dir, model_dir_4dof, out) -> None:
+    """Clutter removal in the packed scenario (Table I): GSR, DR and planning time."""
+    import json
+
+    import numpy as np
+
+    from sbi_grasp.evaluation import ClutterConfig, clutter_removal
+
+    config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects,
+                           max_consecutive_failures=max_failures,
+                           placement_attempts=placement_attempts)
+    results = {}
+    for name in planners:
+        planner = _make_planner(name, model_dir, model_dir_4dof)
+        per_seed = [clutter_removal(planner, config, seed=s) for s in range(seeds)]
+        gsr = np.array([r.gsr for r in per_seed]) * 100
+        dr = np.array([r.dr for r in per_seed]) * 100
+        t = np.array([r.plan_seconds_median for r in per_seed])
+        results[name] = {"planner": planner.name, "gsr_mean": gsr.mean(), "gsr_std": gsr.std(),
+                         "dr_mean": dr.mean(), "dr_std": dr.std(),
+                         "plan_seconds_median": float(np.median(t)),
+                         "seeds": [r.to_dict() for r in per_seed]}
+    click.echo(f"{'planner':<34} {'GSR %':>14} {'DR %':>14} {'plan s':>8}")
+    for r in results.values():
+        click.echo(f"{r['planner']:<34} {r['gsr_mean']:6.1f} ± {r['gsr_std']:4.1f}  "
+                   f"{r['dr_mean']:6.1f} ± {r['dr_std']:4.1f}  {r['plan_seconds_median']:8.3f}")
+    click.echo(f"({rounds} rounds × {seeds} seeds, {n_objects} objects requested, "
+               f"placement budget {placement_attempts}, {max_failures} consecutive failures "
+               "end a round)")
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(json.dumps({"config": config.__dict__, "results": results}, indent=2,
+                                  default=float))
+        tmp.replace(out)

@@ -53,8 +53,13 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
     from sbi_grasp.heuristic import top_down_candidates
     from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.assets import object_set
-    from sbi_grasp.sim.camera import (CameraIntrinsics, DexNoise, render_depth, render_rgb,
-                                      sample_viewpoint)
+    from sbi_grasp.sim.camera import (
+        CameraIntrinsics,
+        DexNoise,
+        render_depth,
+        render_rgb,
+        sample_viewpoint,
+    )
     from sbi_grasp.sim.gripper import REASONS, GraspSimulator
     from sbi_grasp.sim.scene import build_scene
     from sbi_grasp.sim.world import World

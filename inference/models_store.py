@@ -1,0 +1,96 @@
+"""Trained models on disk: SNRE run directories and the models the package ships.
+
+A shipped model is a folder ``sbi_grasp/assets/models/<name>/`` holding ``occupancy.pt``,
+``ratio-0.pt``, ``ratio-1.pt``, ... (one checkpoint per SNRE round) and ``model.json`` (the model
+file it belongs to and how it was trained). :func:`export_run` writes such a folder from a run
+directory; :func:`load_trained` reads either kind.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from inference.posterior import GraspPosterior
+
+__all__ = ["TrainedModel", "load_trained", "export_run", "shipped_model_dir", "SHIPPED"]
+
+SHIPPED = ("packed_6dof", "topdown_4dof")
+
+
+@dataclass
+class TrainedModel:
+    model: str
+    occupancy: torch.nn.Module
+    ratios: list[torch.nn.Module]
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def posterior(self, points, rounds: int | None = None) -> GraspPosterior:
+        used = self.ratios if rounds is None else self.ratios[:rounds]
+        return GraspPosterior(points, self.occupancy, used, model=self.model)
+
+
+def shipped_model_dir(name: str = "packed_6dof") -> Path:
+    """The folder of a model shipped with the package."""
+    if name not in SHIPPED:
+        raise ValueError(f"no shipped model {name!r}; shipped: {list(SHIPPED)}")
+    return Path(str(resources.files("sbi_grasp") / "assets" / "models" / name))
+
+
+def load_trained(path: str | Path | None = None, model: str = "packed_6dof") -> TrainedModel:
+    """Load a run directory, an exported model folder, or (``None``) the shipped ``model``."""
+    from sbi_grasp.nets.checkpoint import load_checkpoint
+
+    root = Path(path) if path is not None else shipped_model_dir(model)
+    if (root / "config.json").exists() and (root / "occupancy").is_dir():
+        from inference.snre import load_run
+
+        run = load_run(root)
+        return TrainedModel(run.config.model, run.occupancy, run.estimators,
+                            {"run_dir": str(root), "metrics": run.metrics})
+    info_path = root / "model.json"
+    if not info_path.exists():
+        raise FileNotFoundError(
+            f"{root} holds no trained model (neither an SNRE run directory nor a model folder "
+            "with model.json); train one with `sbi-grasp train`")
+    info = json.loads(info_path.read_text())
+    occ, _, _ = load_checkpoint(root / "occupancy.pt", kind="ConvOccupancyNet")
+    ratios = []
+    t = 0
+    while (root / f"ratio-{t}.pt").exists():
+        ratios.append(load_checkpoint(root / f"ratio-{t}.pt", kind="RatioEnsemble")[0])
+        t += 1
+    return TrainedModel(info["model"], occ, ratios, info)
+
+
+def export_run(run_dir: str | Path, dest: str | Path, info: dict[str, Any] | None = None) -> Path:
+    """Copy a run's checkpoints into a model folder (written beside ``dest``, then renamed)."""
+    from inference.snre import load_run
+
+    run = load_run(run_dir)
+    dest = Path(dest)
+    tmp = dest.with_name(dest.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    shutil.copy2(Path(run_dir) / "occupancy" / "net.pt", tmp / "occupancy.pt")
+    for t in range(len(run.estimators)):
+        shutil.copy2(Path(run_dir) / f"round-{t}" / "ratio.pt", tmp / f"ratio-{t}.pt")
+    record = {"model": run.config.model, "config": run.config.to_dict(),
+              "table_ii": run.table_ii, **(info or {})}
+    (tmp / "model.json").write_text(json.dumps(record, indent=2, default=str))
+    if dest.exists():
+        old = dest.with_name(dest.name + ".old")
+        os.replace(dest, old)
+        os.replace(tmp, dest)
+        shutil.rmtree(old)
+    else:
+        os.replace(tmp, dest)
+    return dest
