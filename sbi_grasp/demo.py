@@ -80,10 +80,8 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
             grasps = top_down_candidates(points)[:max_grasps]
         else:
             grasps = np.asarray(planner(points, rng))[:max_grasps]
-        z = scene.latent
-        outcomes = GraspSimulator(world).execute(
-            grasps, scene.object_ids, finger_force=z.finger_force,
-            lateral_friction=z.lateral_friction, spinning_friction=z.spinning_friction)
+        outcomes = GraspSimulator(world).execute(grasps, scene.object_ids,
+                                                 **scene.grasp_dynamics())
     finally:
         world.close()
 

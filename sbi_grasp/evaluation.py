@@ -18,6 +18,7 @@ Results are reported as mean ± standard deviation over seeds, with the planning
 
 from __future__ import annotations
 
+import functools
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -135,7 +136,10 @@ def run_round(world, planner: Planner, objects, rng: np.random.Generator,
     record = RoundRecord(placed=scene.latent.n_objects)
     intr = CameraIntrinsics()
     noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
-    execute = execute or _execute_in_place
+    if execute is None:
+        from sbi_grasp.sim.gripper import GraspSimulator
+
+        execute = functools.partial(_execute_in_place, GraspSimulator(world))
     consecutive = 0
     while True:
         _drop_fallen(scene)
@@ -164,7 +168,8 @@ def run_round(world, planner: Planner, objects, rng: np.random.Generator,
         if success:
             record.successes += 1
             record.removed += 1
-            scene.remove_object(body)
+            if body in scene.object_ids:
+                scene.remove_object(body)
             consecutive = 0
         else:
             consecutive += 1
@@ -185,15 +190,17 @@ def _drop_fallen(scene) -> None:
             scene.remove_object(body)
 
 
-def _execute_in_place(scene, grasp: np.ndarray) -> tuple[bool, str, int]:
-    from sbi_grasp.sim.gripper import REASONS, GraspSimulator
+def _execute_in_place(sim, scene, grasp: np.ndarray, settle_steps: int = 120
+                      ) -> tuple[bool, str, int]:
+    """Execute one grasp and let the scene evolve; the lifted object is removed by the caller."""
+    from sbi_grasp.sim.gripper import REASONS
 
-    z = scene.latent
-    sim = GraspSimulator(scene.world)
-    out = sim.execute(grasp[None], scene.object_ids, finger_force=z.finger_force,
-                      lateral_friction=z.lateral_friction,
-                      spinning_friction=z.spinning_friction, keep_state=True)
-    return bool(out.success[0]), REASONS[int(out.reason[0])], int(out.grasped[0])
+    out = sim.execute(grasp[None], scene.object_ids, keep_state=True, **scene.grasp_dynamics())
+    success, body = bool(out.success[0]), int(out.grasped[0])
+    if success:
+        scene.remove_object(body)
+    scene.world.step(settle_steps)
+    return success, REASONS[int(out.reason[0])], body
 
 
 def clutter_removal(planner: Planner, config: ClutterConfig, seed: int = 0, *,

@@ -164,11 +164,8 @@ class SceneSimulator:
         }
 
     def _execute(self, scene, grasps: np.ndarray):
-        z = scene.latent
         sim = self._grasp_simulator_cls(self.world)
-        return sim.execute(grasps, scene.object_ids, finger_force=z.finger_force,
-                           lateral_friction=z.lateral_friction,
-                           spinning_friction=z.spinning_friction)
+        return sim.execute(grasps, scene.object_ids, **scene.grasp_dynamics())
 
     def simulate_shard(self, k: int, root: str | Path) -> Path:
         """Simulate the scenes of shard ``k`` and write it atomically under ``root``."""

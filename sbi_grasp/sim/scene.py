@@ -271,6 +271,16 @@ class Scene:
         return [parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
                 for parts in self.posed_parts()]
 
+    def grasp_dynamics(self) -> dict[str, float]:
+        """Keyword arguments of ``GraspSimulator.execute`` for this scene.
+
+        pybullet multiplies the friction coefficients of the two bodies in contact. The objects
+        carry the scene's μ and γ, so the finger pads get coefficients of 1: the pair
+        coefficients of a finger-object contact are then exactly the latent's μ and γ.
+        """
+        return {"finger_force": self.latent.finger_force, "lateral_friction": 1.0,
+                "spinning_friction": 1.0}
+
     def remove_object(self, body_id: int) -> None:
         """Remove an object (e.g. one that was grasped) from the world and the scene."""
         if body_id not in self.object_ids:

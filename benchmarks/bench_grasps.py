@@ -1,0 +1,161 @@
+"""Grasp-execution speed: full trials against raw physics steps, and the uniform proposal's mix.
+
+Run: ``.venv/bin/python benchmarks/bench_grasps.py [--grasps 2000] [--seed 0]``.
+
+Two measurements per hand (the shipped box hand, and VGN's Panda hand when
+``/work/shared/assets/vgn/panda/hand.urdf`` exists):
+
+* full trials: top-down grasps centred on each object's top, which reach the lift. The wall time
+  of :meth:`GraspSimulator.execute` is compared with the time spent inside its own
+  ``stepSimulation`` calls (target: ratio <= 1.2).
+* uniform mix: x uniform in the workspace, q uniform on S³, on a settled scene of a few boxes
+  and cylinders (target: >= 40 grasps/s on one core).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, random_quat
+from sbi_grasp.sim.gripper import GraspSimulator, panda_hand
+from sbi_grasp.sim.world import World
+
+VGN_HAND = Path("/work/shared/assets/vgn/panda/hand.urdf")
+VGN_OBJECTS = Path("/work/shared/assets/vgn/packed/train")
+PHYSICS = dict(finger_force=20.0, lateral_friction=1.5, spinning_friction=0.003)
+
+
+def build_scene(world: World, rng: np.random.Generator, n_objects: int = 5,
+                meshes: list[Path] | None = None) -> list[int]:
+    """A table (top at z = 0.05) and ``n_objects`` objects at random spots, settled.
+
+    The objects are boxes/cylinders, or, with ``meshes``, URDFs drawn from that list.
+    """
+    p = world.p
+    table = p.createCollisionShape(p.GEOM_BOX, halfExtents=[0.3, 0.3, 0.025])
+    p.createMultiBody(0.0, table, basePosition=[0.15, 0.15, TABLE_HEIGHT - 0.025])
+    objects, centres = [], []
+    for _ in range(1000):
+        if len(objects) == n_objects:
+            break
+        xy = rng.uniform(0.05, WORKSPACE_SIZE - 0.05, 2)
+        if any(np.linalg.norm(xy - c) < 0.075 for c in centres):
+            continue
+        height = rng.uniform(0.04, 0.12)
+        if meshes:
+            urdf = meshes[rng.integers(len(meshes))]
+            yaw = rng.uniform(0, 2 * np.pi)
+            body = world.load_urdf(urdf, [*xy, TABLE_HEIGHT + 0.06],
+                                   [0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])
+            world.step(60)
+            objects.append(body)
+            centres.append(xy)
+            continue
+        if rng.random() < 0.5:
+            half = [rng.uniform(0.015, 0.035), rng.uniform(0.015, 0.035), height / 2]
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+        else:
+            shape = p.createCollisionShape(p.GEOM_CYLINDER, radius=rng.uniform(0.015, 0.035),
+                                           height=height)
+        yaw = rng.uniform(0, 2 * np.pi)
+        body = p.createMultiBody(0.1, shape, basePosition=[*xy, TABLE_HEIGHT + height / 2 + 1e-3],
+                                 baseOrientation=[0, 0, np.sin(yaw / 2), np.cos(yaw / 2)])
+        p.changeDynamics(body, -1, lateralFriction=1.0, spinningFriction=0.0)
+        objects.append(body)
+        centres.append(xy)
+    world.step(240)
+    return objects
+
+
+def top_down_grasps(world: World, objects: list[int], hand_depth: float) -> np.ndarray:
+    """One top-down grasp per object, TCP ``hand_depth`` below the object's top."""
+    rows = []
+    for b in objects:
+        lo, hi = (np.asarray(v) for v in world.p.getAABB(b))
+        centre = (lo + hi) / 2
+        rows.append([centre[0], centre[1], hi[2] - hand_depth, 1.0, 0.0, 0.0, 0.0])
+    return np.array(rows)
+
+
+def bench_hand(name: str, hand_path: Path | None, n_uniform: int, seed: int,
+               meshes: list[Path] | None) -> list[str]:
+    rng = np.random.default_rng(seed)
+    lines = []
+    with World() as world:
+        objects = build_scene(world, rng, meshes=meshes)
+        sim = GraspSimulator(world, panda_hand(hand_path))
+
+        # Full trials: top-down grasps on each object; time again only those reaching the lift.
+        h = top_down_grasps(world, objects, 0.02)
+        first = sim.execute(h, objects, **PHYSICS)
+        full_steps = round(sim.protocol.close_time / world.dt) + round(
+            sim.protocol.lift_time / world.dt)
+        h = np.repeat(h[first.steps == full_steps], 8, axis=0)
+        if len(h) == 0:
+            raise RuntimeError("no top-down grasp reached the lift on this scene")
+        sim.physics_steps, sim.physics_seconds = 0, 0.0
+        t0 = time.perf_counter()
+        out = sim.execute(h, objects, **PHYSICS)
+        wall = time.perf_counter() - t0
+        lines.append(
+            f"| {name} | full trials (top-down, reach the lift) | {len(h)} "
+            f"({int(out.success.sum())} succeed) "
+            f"| {wall / len(h) * 1e3:.1f} ms/trial | {full_steps} steps/trial, "
+            f"{sim.physics_seconds / sim.physics_steps * 1e3:.3f} ms/step | "
+            f"ratio wall/steps = {wall / sim.physics_seconds:.3f} |")
+
+        # Uniform proposal.
+        x = rng.uniform(0, WORKSPACE_SIZE, (n_uniform, 3))
+        q = random_quat(n_uniform, rng)
+        sim.physics_steps, sim.physics_seconds = 0, 0.0
+        t0 = time.perf_counter()
+        out = sim.execute(np.concatenate([x, q], 1), objects, **PHYSICS)
+        wall = time.perf_counter() - t0
+        mix = ", ".join(f"{r} {c / n_uniform:.1%}" for r, c in out.counts().items())
+        ran = (out.steps > 0).mean()
+        kin = out.steps == 0
+        kin_ms = "n/a"
+        if kin.any():
+            # Time of the kinematically decided grasps alone.
+            t1 = time.perf_counter()
+            sim.execute(np.concatenate([x, q], 1)[kin], objects, **PHYSICS)
+            kin_ms = f"{(time.perf_counter() - t1) / kin.sum() * 1e3:.2f} ms"
+        lines.append(
+            f"| {name} | uniform x × uniform S³ | {n_uniform} | {n_uniform / wall:.0f} grasps/s "
+            f"| physics in {ran:.1%} of grasps, kinematic-only grasp {kin_ms} | {mix} |")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--grasps", type=int, default=2000, help="uniform-proposal grasps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--vgn-objects", action="store_true",
+                        help=f"scene of VGN packed/train meshes from {VGN_OBJECTS}")
+    args = parser.parse_args()
+    meshes = None
+    if args.vgn_objects:
+        meshes = sorted(VGN_OBJECTS.glob("*.urdf"))
+        if not meshes:
+            raise SystemExit(f"no URDFs under {VGN_OBJECTS}")
+    torch.set_num_threads(1)
+    hands = [("shipped box hand", None)]
+    if VGN_HAND.is_file():
+        hands.append(("VGN Panda hand", VGN_HAND))
+    print("| hand | grasps | n | speed | cost | detail |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for name, path in hands:
+        for line in bench_hand(name, path, args.grasps, args.seed, meshes):
+            print(line)
+    scene = "VGN packed/train meshes" if meshes else "boxes and cylinders"
+    print(f"(scene: table + 5 {scene}, seed {args.seed}; one process, one core; "
+          "timings on a shared machine)")
+
+
+if __name__ == "__main__":
+    main()
