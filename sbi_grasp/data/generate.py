@@ -225,7 +225,7 @@ def simulate(config: SimulationConfig, out: str | Path, *, proposal: Proposal | 
     executor = executor or SerialExecutor()
     done_scenes = config.scenes - sum(len(config.shard_scenes(k)) for k in todo)
     with tqdm(total=config.scenes, initial=done_scenes, unit="scene", disable=not progress,
-              desc=f"simulate {root.name}") as bar:
+              desc=f"simulate {root.parent.name}/{root.name}") as bar:
         for k in executor.run_shards(config, proposal, todo, root):
             bar.update(len(config.shard_scenes(k)))
     return root
