@@ -1,0 +1,518 @@
+r"""The likelihood-to-evidence ratio classifier r(S | h, o, P) and its ensemble.
+
+Paper section III-B (eqs. 5-11), section V-A (4-DoF variant) and Fig. 3.
+
+The classifier ``d_φ(S, h, o, P) = σ(ℓ_φ(S, h, P))`` separates joint tuples from tuples of the
+product of marginals; at the optimum ``d / (1 - d) = r`` (eq. 8), so the log-ratio is the logit
+itself (eq. 9):  ``log r_φ(S | h, o, P) = ℓ_φ(S, h, P)``. Probabilities are never formed.
+
+Inputs of ℓ_φ, for a grasp ``h = (x, q)`` (6-DoF, ``(*, 7)``) or ``h = (x, u)`` (4-DoF top-down,
+``(*, 5)``, ``u = (cos θ, sin θ)``):
+
+* local features Ψ(P, h): on each used plane, an ``r x r`` window of side ``crop_size`` metres
+  (the gripper's scale), centred on the projection of ``x``, is resampled with
+  ``F.affine_grid`` + ``F.grid_sample`` (``align_corners=False``, as the encoder's scatter).
+  With ``rotate_crop`` the window on the xy plane turns with the hand: its second axis follows the
+  projection onto xy of the hand's closing axis ``y_h = R(q) e_y`` (for 4-DoF
+  ``y_h = (sin θ, -cos θ, 0)``, always horizontal). When that projection is shorter than
+  ``1e-3`` (fingers closing vertically) the xy window stays axis-aligned. Windows on xz and yz are
+  axis-aligned. Three convolutions with separate weights per plane, flattened: a 1x1 channel
+  projection (applied to the planes before resampling, which is exactly equivalent because an
+  affine map per cell commutes with bilinear interpolation), then two 3x3 with stride 2, each
+  followed by a ReLU;
+* ψ(P, x), the sum of the used planes' bilinear samples at ``x`` (section III-A);
+* the grasp: ``2 x / l - 1``, and the orientation as the 9 entries of the rotation matrix
+  ``R(q)`` (quadratic in ``q``, so ℓ is exactly invariant to ``q → -q``) or, for 4-DoF, ``u``;
+* the outcome as ``2 S - 1``;
+
+then fully connected layers (ReLU) to the logit.
+
+Ensemble (eq. 11):  ``r̂ = (1/n) Σ_i r_i``, i.e. ``log r̂ = logsumexp_i(log r_i) - log n``. The
+members share one frozen occupancy encoder: the planes are computed once per scene; the window
+grids and ψ, which hold no parameters, once per grasp for all members.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from sbi_grasp.geometry import quat_to_matrix, yaw_to_matrix
+from sbi_grasp.nets.convonet import (
+    PLANE_AXES,
+    POINT_MARGIN,
+    ConvONetConfig,
+    Planes,
+    _to_scene_batch,
+    normalize_coordinates,
+    plane_coordinates,
+)
+
+__all__ = [
+    "RatioConfig",
+    "RatioEnsembleConfig",
+    "GraspInputs",
+    "RatioEstimator",
+    "RatioEnsemble",
+    "check_grasps",
+    "check_outcomes",
+]
+
+_NORM_ATOL = 1e-3
+_DEGENERATE = 1e-3
+
+
+@dataclass(frozen=True)
+class RatioConfig:
+    """Sizes of the ratio classifier.
+
+    Attributes:
+        dof: 6 (``h = (x, q)``, ``(*, 7)``) or 4 (top-down, ``h = (x, u)``, ``(*, 5)``).
+        crop_size: side (m) of the local windows; 0.1 covers the 0.08 m opening and the 0.05 m
+            finger depth.
+        crop_resolution: ``r``, samples per side of each window.
+        conv_channels: output channels of the three convolutions (per plane).
+        hidden: widths of the fully connected layers before the output logit.
+        planes: planes used for Ψ and ψ; ``None`` → all three for 6-DoF, ``("xy",)`` for 4-DoF.
+        rotate_crop: turn the xy window with the hand's closing axis (module docstring).
+        feature_dim: channels ``c`` of the occupancy planes.
+        padding: the occupancy encoder's padding.
+        workspace_size: side ``l`` (m) of the workspace cube.
+    """
+
+    dof: int = 6
+    crop_size: float = 0.1
+    crop_resolution: int = 8
+    conv_channels: tuple[int, int, int] = (8, 16, 16)
+    hidden: tuple[int, ...] = (128, 128)
+    planes: tuple[str, ...] | None = None
+    rotate_crop: bool = True
+    feature_dim: int = 32
+    padding: float = 0.1
+    workspace_size: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.dof not in (4, 6) or isinstance(self.dof, bool):
+            raise ValueError(f"RatioConfig.dof must be 4 or 6, got {self.dof!r}")
+        if self.planes is None:
+            object.__setattr__(self, "planes", ("xy", "xz", "yz") if self.dof == 6 else ("xy",))
+        for name in ("conv_channels", "hidden", "planes"):
+            value = getattr(self, name)
+            if isinstance(value, list):
+                object.__setattr__(self, name, tuple(value))
+        if not self.planes or any(p not in PLANE_AXES for p in self.planes) or len(
+                set(self.planes)) != len(self.planes):
+            raise ValueError(
+                f"RatioConfig.planes must be distinct names among {list(PLANE_AXES)}, "
+                f"got {self.planes!r}")
+        if len(self.conv_channels) != 3 or not all(_pos_int(c) for c in self.conv_channels):
+            raise ValueError(
+                f"RatioConfig.conv_channels must be 3 positive ints, got {self.conv_channels!r}")
+        if not all(_pos_int(c) for c in self.hidden):
+            raise ValueError(f"RatioConfig.hidden must be positive ints, got {self.hidden!r}")
+        for name in ("crop_resolution", "feature_dim"):
+            if not _pos_int(getattr(self, name)):
+                raise ValueError(f"RatioConfig.{name} must be a positive int, "
+                                 f"got {getattr(self, name)!r}")
+        for name in ("crop_size", "workspace_size"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"RatioConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0 <= self.padding < 1:
+            raise ValueError(f"RatioConfig.padding must be in [0, 1), got {self.padding}")
+        if not isinstance(self.rotate_crop, bool):
+            raise TypeError(f"RatioConfig.rotate_crop must be a bool, got {self.rotate_crop!r}")
+
+    @classmethod
+    def for_occupancy(cls, occupancy: ConvONetConfig, **kwargs) -> RatioConfig:
+        """A configuration reading the planes of an occupancy network built with ``occupancy``."""
+        return cls(feature_dim=occupancy.c_dim, padding=occupancy.padding,
+                   workspace_size=occupancy.workspace_size, **kwargs)
+
+    @property
+    def grasp_dim(self) -> int:
+        """Last dimension of ``h``: 7 for 6-DoF, 5 for 4-DoF."""
+        return 7 if self.dof == 6 else 5
+
+    def check_occupancy(self, occupancy: ConvONetConfig) -> None:
+        """Raise ``ValueError`` naming the fields that disagree with an occupancy configuration."""
+        pairs = {"feature_dim": occupancy.c_dim, "padding": occupancy.padding,
+                 "workspace_size": occupancy.workspace_size}
+        bad = [f"{k}: ratio {getattr(self, k)!r} vs occupancy {v!r}" for k, v in pairs.items()
+               if getattr(self, k) != v]
+        if bad:
+            raise ValueError("ratio and occupancy configurations disagree: " + "; ".join(bad))
+
+
+def _pos_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+
+@dataclass(frozen=True)
+class RatioEnsembleConfig:
+    """An ensemble of ``n_members`` estimators sharing the configuration ``member``."""
+
+    member: RatioConfig = RatioConfig()
+    n_members: int = 5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.member, dict):
+            object.__setattr__(self, "member", RatioConfig(**self.member))
+        if not isinstance(self.member, RatioConfig):
+            raise TypeError(f"RatioEnsembleConfig.member must be a RatioConfig, "
+                            f"got {type(self.member).__name__}")
+        if not _pos_int(self.n_members):
+            raise ValueError(f"RatioEnsembleConfig.n_members must be a positive int, "
+                             f"got {self.n_members!r}")
+
+
+def check_grasps(h: Tensor, dof: int, workspace_size: float, margin: float = POINT_MARGIN,
+                 name: str = "grasps") -> None:
+    """Raise ``ValueError`` unless ``h: (*, 7)`` (6-DoF) or ``(*, 5)`` (4-DoF) is finite, its
+    positions within the workspace widened by ``margin`` and its orientations unit within 1e-3.
+    ``TypeError`` unless a float tensor."""
+    if not isinstance(h, Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(h).__name__}")
+    if not h.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {h.dtype}")
+    d = 7 if dof == 6 else 5
+    what = "(x, q) with q a scalar-last unit quaternion" if dof == 6 else "(x, cos θ, sin θ)"
+    if h.ndim < 1 or h.shape[-1] != d:
+        raise ValueError(f"{dof}-DoF {name} must have shape (*, {d}) = {what}; "
+                         f"got {tuple(h.shape)}")
+    h = h.detach()
+    finite = torch.isfinite(h)
+    if not bool(finite.all()):
+        raise ValueError(f"{name} contain NaN or infinite values "
+                         f"({int((~finite.all(-1)).sum())} grasps)")
+    if h.numel() == 0:
+        return
+    x = h[..., :3]
+    low, high = float(x.min()), float(x.max())
+    if low < -margin or high > workspace_size + margin:
+        raise ValueError(
+            f"{name}: positions lie outside the workspace [0, {workspace_size}]^3 by more than "
+            f"{margin} m (coordinates range over [{low:.4f}, {high:.4f}])")
+    norms = h[..., 3:].norm(dim=-1)
+    off = (norms - 1).abs() > _NORM_ATOL
+    if bool(off.any()):
+        worst = float(norms[off].flatten()[0])
+        kind = "quaternion" if dof == 6 else "yaw vector u"
+        raise ValueError(f"{name}: {int(off.sum())} {kind}s are not unit within {_NORM_ATOL} "
+                         f"(e.g. norm {worst:.6f}); normalise them")
+
+
+def check_outcomes(S: Tensor | float | bool, name: str = "S") -> Tensor:
+    """Outcomes as a float tensor; ``ValueError`` unless every value is 0 or 1."""
+    S = torch.as_tensor(S)
+    if S.dtype == torch.bool:
+        return S.float()
+    if S.is_complex() or not bool(((S == 0) | (S == 1)).all()):
+        raise ValueError(f"{name} must hold grasp outcomes 0/1 (or booleans)")
+    return S.float()
+
+
+class GraspInputs(NamedTuple):
+    """Parameter-free inputs of the classifier for ``L`` grasps in ``Bp`` scenes (shared by the
+    members of an ensemble).
+
+    Attributes:
+        grids: per used plane, the sampling grid of the windows, ``(Bp, L * r, r, 2)``.
+        psi: ``(Bp * L, c)``, ψ(P, x).
+        grasp: ``(Bp * L, 3 + 9)`` or ``(Bp * L, 3 + 2)``, the encoded grasp.
+        shape: the leading shape of the requested output.
+    """
+
+    grids: tuple[Tensor, ...]
+    psi: Tensor
+    grasp: Tensor
+    shape: tuple[int, ...]
+
+
+def _sample_windows(plane: Tensor, grid: Tensor, r: int) -> Tensor:
+    """Windows of ``plane: (Bp, C, R, R)`` on ``grid: (Bp, L * r, r, 2)``.
+
+    Returns ``(Bp * L, C, r, r)``.
+    """
+    Bp, C = plane.shape[:2]
+    w = F.grid_sample(plane, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    return w.reshape(Bp, C, -1, r, r).transpose(1, 2).reshape(-1, C, r, r)
+
+
+class RatioEstimator(nn.Module):
+    """Log-ratio ``log r(S | h, o, P)`` as the classifier's logit (eq. 9).
+
+    The first of the three convolutions is 1x1 (a per-plane channel projection). Being affine
+    per cell, it commutes exactly with bilinear resampling (whose weights sum to one), so it is
+    applied to the planes once per scene and the windows are cut from the projected planes; the
+    ReLU follows the resampling. Then two 3x3 convolutions with stride 2.
+
+    Args:
+        config: sizes; defaults when ``None``.
+        seed: when given, the parameters are initialised from ``torch.manual_seed(seed)`` inside
+            ``torch.random.fork_rng`` (the caller's global RNG state is left untouched).
+    """
+
+    def __init__(self, config: RatioConfig | None = None, seed: int | None = None):
+        super().__init__()
+        self.config = RatioConfig() if config is None else config
+        if not isinstance(self.config, RatioConfig):
+            raise TypeError(f"config must be a RatioConfig, got {type(config).__name__}")
+        cfg = self.config
+        n, c, r = len(cfg.planes), cfg.feature_dim, cfg.crop_resolution
+        k1, k2, k3 = cfg.conv_channels
+        r_out = math.ceil(math.ceil(r / 2) / 2)
+        with torch.random.fork_rng(devices=[], enabled=seed is not None):
+            if seed is not None:
+                torch.manual_seed(seed)
+            self.project = nn.Conv2d(n * c, n * k1, 1, groups=n)
+            self.local = nn.Sequential(
+                nn.ReLU(),
+                nn.Conv2d(n * k1, n * k2, 3, stride=2, padding=1, groups=n), nn.ReLU(),
+                nn.Conv2d(n * k2, n * k3, 3, stride=2, padding=1, groups=n), nn.ReLU(),
+                nn.Flatten(),
+            )
+            width = n * k3 * r_out * r_out + c + 3 + (9 if cfg.dof == 6 else 2) + 1
+            layers: list[nn.Module] = []
+            for w in cfg.hidden:
+                layers += [nn.Linear(width, w), nn.ReLU()]
+                width = w
+            layers.append(nn.Linear(width, 1))
+            self.head_mlp = nn.Sequential(*layers)
+
+    @property
+    def _dtype(self) -> torch.dtype:
+        return self.head_mlp[-1].weight.dtype
+
+    def _check_planes(self, planes: Planes) -> None:
+        if not isinstance(planes, Planes):
+            raise TypeError(f"planes must be Planes (from ConvOccupancyNet.encode), "
+                            f"got {type(planes).__name__}")
+        c = self.config.feature_dim
+        for name in self.config.planes:
+            p = planes.get(name)
+            if p.ndim != 4 or p.shape[1] != c or p.shape[0] != planes.batch_size:
+                raise ValueError(f"plane {name} must have shape (B, {c}, R, R); "
+                                 f"got {tuple(p.shape)}")
+
+    def prepare(self, planes: Planes, h: Tensor, occupancy_features: Tensor | None = None, *,
+                validate: bool = True) -> GraspInputs:
+        """Window grids, ψ and grasp encoding of ``h`` (no parameters involved).
+
+        Args:
+            planes: planes of ``B`` scenes (or 1).
+            h: ``(G,)``, ``(M, G)`` (planes of batch 1) or ``(B, *, G)`` with ``G`` = 7 or 5.
+            occupancy_features: optional precomputed ψ(P, x) of shape ``(*h.shape[:-1], c)``,
+                the sum over ``config.planes`` of the planes' samples at ``x``.
+            validate: check the planes and grasps (``ValueError`` naming the problem).
+        """
+        cfg = self.config
+        if validate:
+            self._check_planes(planes)
+            check_grasps(h, cfg.dof, cfg.workspace_size)
+        h3, lead = _to_scene_batch(h.to(self._dtype), planes.batch_size, "grasps")
+        Bp, L, _ = h3.shape
+        x = h3[..., :3]
+        if cfg.dof == 6:
+            q = h3[..., 3:]
+            rot = quat_to_matrix(q / q.norm(dim=-1, keepdim=True))  # (Bp, L, 3, 3)
+            orient = rot.flatten(-2)
+        else:
+            u = h3[..., 3:]
+            u = u / u.norm(dim=-1, keepdim=True)
+            rot = yaw_to_matrix(u)
+            orient = u
+        uvw = normalize_coordinates(x, cfg.workspace_size, cfg.padding)
+        half = cfg.crop_size / (cfg.workspace_size * (1.0 + cfg.padding))
+        eye = torch.eye(2, dtype=x.dtype, device=x.device).expand(Bp, L, 2, 2)
+        grids, psi = [], 0
+        r = cfg.crop_resolution
+        for name in cfg.planes:
+            centre = 2.0 * plane_coordinates(uvw, name) - 1.0  # (Bp, L, 2)
+            turn = self._xy_turn(rot, eye) if (name == "xy" and cfg.rotate_crop) else eye
+            theta = torch.cat([half * turn, centre.unsqueeze(-1)], -1)  # (Bp, L, 2, 3)
+            grid = F.affine_grid(theta.reshape(Bp * L, 2, 3), [Bp * L, 1, r, r],
+                                 align_corners=False)
+            grids.append(grid.reshape(Bp, L * r, r, 2))
+            if occupancy_features is None:
+                point = F.grid_sample(planes.get(name).to(self._dtype), centre.unsqueeze(2),
+                                      mode="bilinear", padding_mode="border",
+                                      align_corners=False)
+                psi = psi + point.squeeze(-1).transpose(1, 2)
+        if occupancy_features is not None:
+            if tuple(occupancy_features.shape) != (*lead, cfg.feature_dim):
+                raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
+                                 f"; got {tuple(occupancy_features.shape)}")
+            psi = occupancy_features.to(self._dtype)
+        pos = 2.0 * x / cfg.workspace_size - 1.0
+        grasp = torch.cat([pos, orient], -1)
+        return GraspInputs(tuple(grids), psi.reshape(Bp * L, -1), grasp.reshape(Bp * L, -1),
+                           lead)
+
+    @staticmethod
+    def _xy_turn(rot: Tensor, eye: Tensor) -> Tensor:
+        """``(*, 2, 2)`` rotation whose second column is the closing axis projected onto xy."""
+        d = rot[..., :2, 1]  # (x, y) of the hand's y axis
+        n = d.norm(dim=-1, keepdim=True)
+        d = d / n.clamp_min(_DEGENERATE)
+        turn = torch.stack([torch.stack([d[..., 1], d[..., 0]], -1),
+                            torch.stack([-d[..., 0], d[..., 1]], -1)], -2)
+        return torch.where((n > _DEGENERATE).unsqueeze(-1), turn, eye)
+
+    def project_planes(self, planes: Planes) -> list[Tensor]:
+        """The first (1x1) convolution on each used plane → ``[(Bp, k1, R, R)]`` per plane."""
+        stacked = torch.cat([planes.get(n).to(self._dtype) for n in self.config.planes], 1)
+        return list(self.project(stacked).chunk(len(self.config.planes), 1))
+
+    def windows(self, planes: Planes, inputs: GraspInputs) -> Tensor:
+        """Projected windows of all used planes → ``(Bp * L, n_planes * k1, r, r)``."""
+        r = self.config.crop_resolution
+        return torch.cat([_sample_windows(p, g, r)
+                          for p, g in zip(self.project_planes(planes), inputs.grids,
+                                          strict=True)], 1)
+
+    def embed(self, windows: Tensor, inputs: GraspInputs) -> Tensor:
+        """Features before the outcome enters: ``(Bp * L, F)``."""
+        return torch.cat([self.local(windows), inputs.psi, inputs.grasp], -1)
+
+    def head(self, features: Tensor, S: Tensor) -> Tensor:
+        """Logit from ``features: (L, F)`` and outcomes ``S: (L,)`` in {0, 1} → ``(L,)``."""
+        s = (2.0 * S.to(features.dtype) - 1.0).reshape(-1, 1).expand(features.shape[0], 1)
+        return self.head_mlp(torch.cat([features, s], -1)).squeeze(-1)
+
+    def features(self, planes: Planes, h: Tensor, occupancy_features: Tensor | None = None, *,
+                 validate: bool = True) -> tuple[Tensor, tuple[int, ...]]:
+        """Outcome-free features of ``h`` and the output's leading shape (see :meth:`head`)."""
+        inputs = self.prepare(planes, h, occupancy_features, validate=validate)
+        return self.embed(self.windows(planes, inputs), inputs), inputs.shape
+
+    def forward(self, planes: Planes, h: Tensor, S: Tensor | float | bool = 1,
+                occupancy_features: Tensor | None = None, *, validate: bool = True) -> Tensor:
+        """``log r(S | h, o, P)``, the logit of ``d_φ(S, h, o, P)``.
+
+        Args:
+            planes: from ``ConvOccupancyNet.encode``, batch ``B`` (or 1).
+            h: ``(G,)``, ``(M, G)`` (planes of batch 1) or ``(B, *, G)``; ``G`` = 7 or 5.
+            S: outcomes in {0, 1}, broadcastable to ``h.shape[:-1]``.
+            occupancy_features: optional precomputed ψ(P, x), ``(*h.shape[:-1], c)``.
+            validate: check inputs (``ValueError`` naming the problem).
+
+        Returns:
+            ``(*h.shape[:-1])`` log-ratios.
+        """
+        S = check_outcomes(S) if validate else torch.as_tensor(S)
+        feats, shape = self.features(planes, h, occupancy_features, validate=validate)
+        return self.head(feats, _flat_outcomes(S, shape, feats.device)).reshape(shape)
+
+
+def _flat_outcomes(S: Tensor, shape: tuple[int, ...], device: torch.device) -> Tensor:
+    return torch.broadcast_to(S.to(device), shape).reshape(-1)
+
+
+class RatioEnsemble(nn.Module):
+    """Ensemble ``log r̂ = logsumexp_i(log r_i) - log n`` (eq. 11) of estimators with one config.
+
+    Evaluation shares the parameter-free work across members (window grids, ψ, the resampling
+    of the members' projected planes) and runs the members' convolutions as one grouped
+    convolution. Grasps are processed in chunks of at most ``chunk_size`` per pass, which keeps
+    the windows in cache (about twice as fast as one pass over 1800 grasps on a CPU).
+
+    Args:
+        members: the trained estimators (same :class:`RatioConfig`).
+        chunk_size: grasps per internal pass.
+    """
+
+    def __init__(self, members: Sequence[RatioEstimator], chunk_size: int = 512):
+        super().__init__()
+        members = list(members)
+        if not members:
+            raise ValueError("RatioEnsemble needs at least one member")
+        if not all(isinstance(m, RatioEstimator) for m in members):
+            raise TypeError("RatioEnsemble members must be RatioEstimator instances")
+        if not _pos_int(chunk_size):
+            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        first = members[0].config
+        for i, m in enumerate(members[1:], 1):
+            if m.config != first:
+                diff = [f.name for f in fields(first)
+                        if getattr(first, f.name) != getattr(m.config, f.name)]
+                raise ValueError(f"RatioEnsemble member {i} has a different configuration "
+                                 f"(fields {diff})")
+        self.members = nn.ModuleList(members)
+        self.chunk_size = chunk_size
+
+    @classmethod
+    def from_config(cls, config: RatioEnsembleConfig, seed: int | None = None) -> RatioEnsemble:
+        """Fresh members; member ``i`` is initialised from ``seed + i`` when ``seed`` is given."""
+        return cls([RatioEstimator(config.member, None if seed is None else seed + i)
+                    for i in range(config.n_members)])
+
+    @property
+    def config(self) -> RatioEnsembleConfig:
+        return RatioEnsembleConfig(self.members[0].config, len(self.members))
+
+    def member_log_ratios(self, planes: Planes, h: Tensor, S: Tensor | float | bool = 1,
+                          occupancy_features: Tensor | None = None, *,
+                          validate: bool = True) -> Tensor:
+        """Every member's ``log r_i``: ``(n, *h.shape[:-1])``; same arguments as ``forward``."""
+        first = self.members[0]
+        cfg = first.config
+        if validate:
+            S = check_outcomes(S)
+            first._check_planes(planes)
+            check_grasps(h, cfg.dof, cfg.workspace_size)
+        h3, lead = _to_scene_batch(h, planes.batch_size, "grasps")
+        Bp, L = h3.shape[:2]
+        S3 = torch.broadcast_to(torch.as_tensor(S).to(h.device), lead).reshape(Bp, L)
+        psi3 = None
+        if occupancy_features is not None:
+            if tuple(occupancy_features.shape) != (*lead, cfg.feature_dim):
+                raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
+                                 f"; got {tuple(occupancy_features.shape)}")
+            psi3 = occupancy_features.reshape(Bp, L, -1)
+        # Members' projected planes stacked on channels, plane by plane: (Bp, n * k1, R, R).
+        projected = [m.project_planes(planes) for m in self.members]
+        stacked = [torch.cat([p[j] for p in projected], 1) for j in range(len(cfg.planes))]
+        step = max(1, self.chunk_size // Bp)
+        out = [self._chunk(planes, stacked, h3[:, i:i + step], S3[:, i:i + step],
+                           None if psi3 is None else psi3[:, i:i + step])
+               for i in range(0, L, step)]
+        return torch.cat(out, -1).reshape(len(self.members), *lead)
+
+    def _chunk(self, planes: Planes, stacked: list[Tensor], h3: Tensor, S3: Tensor,
+               psi3: Tensor | None) -> Tensor:
+        """``log r_i`` of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
+        first = self.members[0]
+        cfg = first.config
+        inputs = first.prepare(planes, h3, psi3, validate=False)
+        n_planes, n_members = len(cfg.planes), len(self.members)
+        # One resampling per plane for all members, then one grouped convolution per layer
+        # with a group per (plane, member): channel order (plane, member, channel) throughout.
+        x = F.relu(torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
+                              for p, grid in zip(stacked, inputs.grids, strict=True)], 1))
+        for layer in (1, 3):
+            convs = [m.local[layer] for m in self.members]
+            weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
+                                for j in range(n_planes) for c in convs], 0)
+            bias = torch.cat([c.bias.chunk(n_planes, 0)[j]
+                              for j in range(n_planes) for c in convs], 0)
+            x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1,
+                                groups=n_planes * n_members))
+        N = x.shape[0]
+        local = x.reshape(N, n_planes, n_members, -1).permute(2, 0, 1, 3).reshape(
+            n_members, N, -1)
+        S_flat = S3.reshape(-1)
+        out = [m.head(torch.cat([local[i], inputs.psi, inputs.grasp], -1), S_flat)
+               for i, m in enumerate(self.members)]
+        return torch.stack(out).reshape(n_members, *inputs.shape)
+
+    def forward(self, planes: Planes, h: Tensor, S: Tensor | float | bool = 1,
+                occupancy_features: Tensor | None = None, *, validate: bool = True) -> Tensor:
+        """``log r̂(S | h, o, P)``: ``(*h.shape[:-1])``; arguments as ``RatioEstimator.forward``."""
+        logs = self.member_log_ratios(planes, h, S, occupancy_features, validate=validate)
+        return torch.logsumexp(logs, 0) - math.log(len(self.members))
