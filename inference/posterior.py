@@ -138,8 +138,9 @@ class GraspPosterior:
                init_from_prior: int | None = None, return_mcmc: bool = False):
         """Posterior samples by GeodesicHMC, ``num_chains`` chains run together.
 
-        Chains start from the best of ``init_from_prior`` (default 16 × chains) exact prior
-        samples, ranked by posterior density, so warm-up starts in the typical set.
+        Chains start from ``num_chains`` points resampled, by their learned-ratio weights, from
+        ``init_from_prior`` (default 32 × chains) exact prior samples, so warm-up starts close
+        to the typical set of the posterior.
 
         Returns ``{"x": (num_samples * num_chains, 3), "q": (..., 4|2)}`` (draws then chains
         flattened), plus the ``pyro.infer.MCMC`` object when ``return_mcmc``.
@@ -148,7 +149,7 @@ class GraspPosterior:
 
         from inference.hmc import GeodesicHMC, chains
 
-        init = self._initial_points(num_chains, init_from_prior or 16 * num_chains, seed)
+        init = self._initial_points(num_chains, init_from_prior or 32 * num_chains, seed)
         kernel = GeodesicHMC(self.conditioned_model(), step_size=step_size, num_steps=num_steps,
                              num_chains=num_chains, init_params=init, seed=seed)
         mcmc = MCMC(kernel, num_samples=num_samples, warmup_steps=warmup_steps,
@@ -160,11 +161,21 @@ class GraspPosterior:
         return (out, mcmc) if return_mcmc else out
 
     def _initial_points(self, num_chains: int, pool: int, seed: int | None) -> dict:
+        """Sampling-importance-resampling from exact prior draws: chains start near p̂.
+
+        The pool is drawn from p_0 itself, so the importance weights are the learned ratios
+        alone, Σ_k log r̂_k; ``num_chains`` points are resampled with those weights.
+        """
         prior = self.sample_prior(pool, seed=seed)
+        if not self.ratios:
+            return {k: v[:num_chains] for k, v in prior.items()}
         with torch.no_grad():
-            lp = self.log_prob(prior["x"], prior["q"])
-        best = torch.topk(lp, num_chains).indices
-        return {k: v[best] for k, v in prior.items()}
+            h = self.module.to_grasp(prior["x"], prior["q"])
+            logw = sum(self._member_ratio(r, h, self.S) for r in self.ratios)
+        gen = torch.Generator().manual_seed(0 if seed is None else seed)
+        idx = torch.multinomial(torch.softmax(logw, 0), num_chains, replacement=True,
+                                generator=gen)
+        return {k: v[idx] for k, v in prior.items()}
 
     def map(self, *, num_candidates: int = 1800, top_k: int = 20, num_steps: int = 100,
             seed: int | None = None, return_all: bool = False) -> dict:

@@ -87,12 +87,12 @@ PRESETS: dict[str, dict[str, Any]] = {
     # Tests and CI: a couple of minutes on 2 cores.
     "smoke": dict(occupancy_scenes=6, occupancy_epochs=3, scenes_per_round=6,
                   grasps_per_scene=48, members=2, epochs=2, heldout_scenes=3,
-                  heldout_grasps=48, hmc_chains=16, hmc_warmup=15, hmc_steps=4),
+                  heldout_grasps=48, hmc_chains=16, hmc_warmup=10, hmc_steps=4),
     # One workstation, about two hours on 2 cores.
-    "default": dict(occupancy_scenes=200, occupancy_epochs=40, scenes_per_round=300,
-                    grasps_per_scene=256, members=5, epochs=30, heldout_scenes=40,
-                    heldout_grasps=200, hmc_chains=64, hmc_warmup=60, hmc_steps=8,
-                    scenes_per_shard=10, workers=2),
+    "default": dict(occupancy_scenes=160, occupancy_epochs=30, scenes_per_round=240,
+                    grasps_per_scene=200, members=5, epochs=15, heldout_scenes=30,
+                    heldout_grasps=150, hmc_chains=50, hmc_warmup=20, hmc_steps=4,
+                    scenes_per_shard=8, workers=2),
     # The paper's budget (7500 scenes × 4000 grasps per round, 5 members, 80 epochs): a cluster.
     "paper": dict(occupancy_scenes=7500, occupancy_epochs=80, scenes_per_round=7500,
                   grasps_per_scene=4000, members=5, epochs=80, heldout_scenes=2000,
@@ -283,7 +283,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
                 "grasps": int(success.numel()), "positives": int(success.sum()),
                 "success_rate": float(success.float().mean()),
                 "seconds": time.perf_counter() - t0,
-                "history": getattr(ensemble, "history", None)}
+                "histories": getattr(ensemble, "training_histories", None)}
             save_checkpoint(ratio_path, ensemble, ensemble.config, extra={"round": t})
             _atomic_json(metrics_path, metrics)
         estimators.append(load_checkpoint(ratio_path, kind="RatioEnsemble")[0])
