@@ -34,8 +34,13 @@ def main() -> None:
 @click.option("--scenes-per-shard", type=click.IntRange(min=1), default=4, show_default=True)
 @click.option("--depth-noise", type=click.Choice(["dex", "none"]), default="dex",
               show_default=True)
+@click.option("--occupancy-uniform", type=click.IntRange(min=0), default=2048, show_default=True,
+              help="uniform occupancy queries per scene")
+@click.option("--occupancy-surface", type=click.IntRange(min=0), default=2048, show_default=True,
+              help="near-surface occupancy queries per scene")
 def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed, objects, split,
-             n_objects, scenes_per_shard, depth_noise) -> None:
+             n_objects, scenes_per_shard, depth_noise, occupancy_uniform,
+             occupancy_surface) -> None:
     """Simulate a grasp dataset (resumable: rerun the same command to finish a killed run)."""
     from sbi_grasp.data.executors import executor_from_options
     from sbi_grasp.data.generate import SimulationConfig
@@ -44,7 +49,8 @@ def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed
     config = SimulationConfig(
         scenes=scenes, grasps_per_scene=grasps_per_scene, proposal=proposal, seed=seed,
         objects=objects, split=split, n_objects=n_objects, scenes_per_shard=scenes_per_shard,
-        depth_noise=depth_noise)
+        depth_noise=depth_noise, occupancy_uniform=occupancy_uniform,
+        occupancy_surface=occupancy_surface)
     root = run(config, out, executor=executor_from_options(workers, ray_address))
     click.echo(f"dataset written to {root}")
 
@@ -213,3 +219,7 @@ def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placemen
         tmp.write_text(json.dumps({"config": config.__dict__, "results": results}, indent=2,
                                   default=float))
         tmp.replace(out)
+
+
+if __name__ == "__main__":
+    main()

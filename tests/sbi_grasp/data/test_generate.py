@@ -1,0 +1,116 @@
+"""Dataset jobs: determinism, resumption after a kill, workers equal a serial run."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from sbi_grasp.data.executors import ProcessExecutor
+from sbi_grasp.data.generate import (
+    DatasetMismatchError,
+    SceneSimulator,
+    SimulationConfig,
+    load_dataset,
+    simulate,
+)
+from sbi_grasp.data.shards import shard_path
+
+CFG = SimulationConfig(scenes=4, grasps_per_scene=24, seed=3, scenes_per_shard=2,
+                       occupancy_uniform=256, occupancy_surface=256, n_objects=3)
+
+
+def _equal(a, b):
+    for k in a:
+        if k == "reasons":
+            assert a[k] == b[k]
+        else:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ref")
+    simulate(CFG, root, progress=False)
+    return load_dataset(root)
+
+
+def test_schema_and_content(reference):
+    n, m = CFG.scenes, CFG.grasps_per_scene
+    assert reference["points"].shape == (n, 2048, 3)
+    assert reference["grasps"].shape == (n, m, 7)
+    assert reference["success"].shape == reference["reason"].shape == (n, m)
+    assert reference["occ_points"].shape == (n, 512, 3)
+    assert reference["occ_labels"].any() and not reference["occ_labels"].all()
+    np.testing.assert_array_equal(reference["scene_index"], np.arange(n))
+    z = json.loads(reference["latent"][0])
+    assert 1 <= len(z["object_names"]) <= 3 and 1 <= z["lateral_friction"] <= 2
+    # successes are exactly the grasps whose reason is "success"
+    np.testing.assert_array_equal(reference["success"], reference["reason"] == 0)
+
+
+def test_same_seed_same_scene_and_outcomes(reference):
+    sim = SceneSimulator(CFG)
+    try:
+        again = sim.simulate_scene(2)
+    finally:
+        sim.close()
+    np.testing.assert_array_equal(again["points"], reference["points"][2])
+    np.testing.assert_array_equal(again["success"], reference["success"][2])
+    assert json.loads(again["latent"]) == json.loads(reference["latent"][2])
+
+
+def test_workers_equal_serial(reference, tmp_path):
+    simulate(CFG, tmp_path, executor=ProcessExecutor(2), progress=False)
+    _equal(load_dataset(tmp_path), reference)
+
+
+def test_killed_run_resumes_to_the_same_data(reference, tmp_path):
+    cmd = [sys.executable, "-m", "sbi_grasp.cli", "simulate", "--scenes", "4",
+           "--grasps-per-scene", "24", "--seed", "3", "--scenes-per-shard", "2",
+           "--n-objects", "3", "--out", str(tmp_path)]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    occ = ["--occupancy-uniform", "256", "--occupancy-surface", "256"]
+    proc = subprocess.Popen(cmd + occ, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not shard_path(tmp_path, 0).exists() and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert shard_path(tmp_path, 0).exists()
+    subprocess.run(cmd + occ, env=env, check=True, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+    assert not list(tmp_path.glob("*.tmp"))
+    _equal(load_dataset(tmp_path), reference)
+
+
+def test_other_configuration_is_refused(tmp_path):
+    simulate(SimulationConfig(scenes=1, grasps_per_scene=2, occupancy_uniform=8,
+                              occupancy_surface=8), tmp_path, progress=False)
+    with pytest.raises(DatasetMismatchError, match="grasps_per_scene"):
+        simulate(SimulationConfig(scenes=1, grasps_per_scene=3, occupancy_uniform=8,
+                                  occupancy_surface=8), tmp_path, progress=False)
+
+
+def test_corrupted_shard_is_regenerated(reference, tmp_path):
+    simulate(CFG, tmp_path, progress=False)
+    path = shard_path(tmp_path, 1)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with pytest.raises(OSError):
+        load_dataset(tmp_path)
+    simulate(CFG, tmp_path, progress=False)
+    _equal(load_dataset(tmp_path), reference)
+
+
+@pytest.mark.parametrize("bad", [dict(scenes=0), dict(grasps_per_scene=0), dict(split="val"),
+                                 dict(depth_noise="gauss")])
+def test_bad_configuration(bad):
+    with pytest.raises(ValueError):
+        SimulationConfig(**bad)
