@@ -28,6 +28,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -52,6 +53,8 @@ class SNREConfig:
     occupancy_scenes: int = 8
     occupancy_epochs: int = 5
     occupancy_batch: int = 8
+    occupancy_lr: float = 1e-3
+    occupancy_from: str | None = None
     scenes_per_round: int = 8
     grasps_per_scene: int = 64
     members: int = 2
@@ -89,7 +92,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   grasps_per_scene=48, members=2, epochs=2, heldout_scenes=3,
                   heldout_grasps=48, hmc_chains=16, hmc_warmup=10, hmc_steps=4),
     # One workstation, about two hours on 2 cores.
-    "default": dict(occupancy_scenes=160, occupancy_epochs=30, scenes_per_round=240,
+    "default": dict(occupancy_scenes=160, occupancy_epochs=20, scenes_per_round=240,
                     grasps_per_scene=200, members=5, epochs=15, heldout_scenes=30,
                     heldout_grasps=150, hmc_chains=50, hmc_warmup=20, hmc_steps=4,
                     scenes_per_shard=8, workers=2),
@@ -244,10 +247,17 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     # 1. The occupancy network (the position prior, eq. 4).
     occ_dir = root / "occupancy"
     occ_path = occ_dir / "net.pt"
-    datasets["occupancy"] = _simulate(config, occ_dir / "data", scenes=config.occupancy_scenes,
-                                      grasps=1, proposal=UniformProposal(), seed=int(seeds[0]),
-                                      split="train", progress=progress)
+    if config.occupancy_from is not None and not occ_path.exists():
+        occ_dir.mkdir(parents=True, exist_ok=True)
+        load_checkpoint(config.occupancy_from, kind="ConvOccupancyNet")  # refuse a bad file
+        tmp = occ_path.with_name("net.pt.tmp")
+        shutil.copyfile(config.occupancy_from, tmp)
+        os.replace(tmp, occ_path)
+        metrics["occupancy"] = {"copied_from": config.occupancy_from}
     if not occ_path.exists():
+        datasets["occupancy"] = _simulate(
+            config, occ_dir / "data", scenes=config.occupancy_scenes, grasps=1,
+            proposal=UniformProposal(), seed=int(seeds[0]), split="train", progress=progress)
         data = load_dataset(datasets["occupancy"])
         torch.manual_seed(int(seeds[1]))
         occ = ConvOccupancyNet(ConvONetConfig())
@@ -255,7 +265,8 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
         history = train_occupancy(
             occ, torch.as_tensor(data["points"]), torch.as_tensor(data["occ_points"]),
             torch.as_tensor(data["occ_labels"]), epochs=config.occupancy_epochs,
-            batch_size=config.occupancy_batch, seed=int(seeds[1]), progress=progress)
+            batch_size=config.occupancy_batch, lr=config.occupancy_lr, seed=int(seeds[1]),
+            progress=progress)
         metrics["occupancy"] = {"history": history, "seconds": time.perf_counter() - t0}
         save_checkpoint(occ_path, occ, occ.config, extra={"run": str(root)})
         _atomic_json(metrics_path, metrics)

@@ -81,11 +81,15 @@ def demo(out, seed, objects, gui) -> None:
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=click.IntRange(min=1), default=None)
 @click.option("--ray-address", default=None)
-def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address) -> None:
+@click.option("--occupancy-from", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="reuse a trained occupancy network checkpoint instead of training one")
+def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address,
+          occupancy_from) -> None:
     """Train the occupancy network and SNRE rounds (inference.run_snre)."""
     from inference.snre import run_snre
 
-    overrides = {"model": model, "objects": objects, "seed": seed}
+    overrides = {"model": model, "objects": objects, "seed": seed,
+                 "occupancy_from": occupancy_from}
     if workers is not None:
         overrides["workers"] = workers
     if ray_address is not None:
