@@ -185,10 +185,13 @@ def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None
 @click.option("--placement-attempts", type=click.IntRange(min=1), default=12, show_default=True)
 @click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None)
 @click.option("--model-dir-4dof", type=click.Path(file_okay=False, path_type=Path), default=None)
+@click.option("--require-reachability", is_flag=True,
+              help="also run every planner behind the arm's IK and path check (Panda arm), and "
+                   "report both")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="write every round's record to this JSON file")
 def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placement_attempts,
-             model_dir, model_dir_4dof, out) -> None:
+             model_dir, model_dir_4dof, require_reachability, out) -> None:
     """Clutter removal in the packed scenario (Table I): GSR, DR and planning time."""
     import json
 
@@ -201,19 +204,36 @@ def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placemen
                            placement_attempts=placement_attempts)
     results = {}
     for name in planners:
-        planner = _make_planner(name, model_dir, model_dir_4dof)
-        per_seed = [clutter_removal(planner, config, seed=s) for s in range(seeds)]
-        gsr = np.array([r.gsr for r in per_seed]) * 100
-        dr = np.array([r.dr for r in per_seed]) * 100
-        t = np.array([r.plan_seconds_median for r in per_seed])
-        results[name] = {"planner": planner.name, "gsr_mean": gsr.mean(), "gsr_std": gsr.std(),
-                         "dr_mean": dr.mean(), "dr_std": dr.std(),
-                         "plan_seconds_median": float(np.median(t)),
-                         "seeds": [r.to_dict() for r in per_seed]}
+        variants = [(name, _make_planner(name, model_dir, model_dir_4dof))]
+        if require_reachability:
+            from sbi_grasp.reach import ReachablePlanner, panda_arm
+
+            inner = _make_planner(name, model_dir, model_dir_4dof)
+            variants.append((f"{name}+reach", ReachablePlanner(inner, panda_arm(),
+                                                              max_candidates=3)))
+        for key, planner in variants:
+            per_seed = [clutter_removal(planner, config, seed=s) for s in range(seeds)]
+            gsr = np.array([r.gsr for r in per_seed]) * 100
+            dr = np.array([r.dr for r in per_seed]) * 100
+            t = np.array([r.plan_seconds_median for r in per_seed])
+            results[key] = {"planner": planner.name, "gsr_mean": gsr.mean(),
+                            "gsr_std": gsr.std(), "dr_mean": dr.mean(), "dr_std": dr.std(),
+                            "plan_seconds_median": float(np.median(t)),
+                            "seeds": [r.to_dict() for r in per_seed]}
+            history = getattr(planner, "history", None)
+            if history is not None:
+                first = [h["first_choice_reachable"] for h in history
+                         if h.get("first_choice_reachable") is not None]
+                results[key]["first_choice_reachable"] = (sum(first) / len(first)
+                                                          if first else float("nan"))
+                planner.close()
     click.echo(f"{'planner':<34} {'GSR %':>14} {'DR %':>14} {'plan s':>8}")
     for r in results.values():
+        reach = (f"  first choice reachable {100 * r['first_choice_reachable']:.0f} %"
+                 if "first_choice_reachable" in r else "")
         click.echo(f"{r['planner']:<34} {r['gsr_mean']:6.1f} ± {r['gsr_std']:4.1f}  "
-                   f"{r['dr_mean']:6.1f} ± {r['dr_std']:4.1f}  {r['plan_seconds_median']:8.3f}")
+                   f"{r['dr_mean']:6.1f} ± {r['dr_std']:4.1f}  "
+                   f"{r['plan_seconds_median']:8.3f}{reach}")
     click.echo(f"({rounds} rounds × {seeds} seeds, {n_objects} objects requested, "
                f"placement budget {placement_attempts}, {max_failures} consecutive failures "
                "end a round)")
@@ -223,6 +243,21 @@ def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placemen
         tmp.write_text(json.dumps({"config": config.__dict__, "results": results}, indent=2,
                                   default=float))
         tmp.replace(out)
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="HTML file to write (default: RUN_DIR/report.html)")
+@click.option("--scene", "scene_index", type=click.IntRange(min=0), default=0, show_default=True,
+              help="held-out scene shown in the posterior figure")
+@click.option("--seed", type=int, default=0, show_default=True)
+def report(run_dir, out, scene_index, seed) -> None:
+    """Write the run's self-contained HTML report (coverage, Table II, figures, MCMC health)."""
+    from diagnostics.report import build_report
+
+    path = build_report(run_dir, out, scene_index=scene_index, seed=seed)
+    click.echo(f"report written to {path}")
 
 
 if __name__ == "__main__":
