@@ -61,12 +61,13 @@ class _Page(HTMLParser):
 
 
 @pytest.fixture(scope="module")
-def report(tmp_path_factory):
-    from diagnostics.report import build_report
-    from inference.snre import run_snre
+def report(smoke_run, tmp_path_factory):
+    import shutil
 
-    run_dir = tmp_path_factory.mktemp("smoke") / "run"
-    run_snre(rounds=2, preset="smoke", run_dir=run_dir, progress=False)
+    from diagnostics.report import build_report
+
+    run_dir = tmp_path_factory.mktemp("report") / "run"
+    shutil.copytree(smoke_run, run_dir)
     path = build_report(run_dir, scene_index=1, seed=0)
     page = _Page()
     text = path.read_text(encoding="utf-8")

@@ -1,0 +1,71 @@
+"""run_snre end to end on the smoke preset, its resumption, and the planner calls after it."""
+
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from inference.snre import SNREConfig, load_run, run_snre
+
+
+@pytest.mark.slow
+def test_smoke_run_end_to_end(smoke_run):
+    result = load_run(smoke_run)
+    assert len(result.estimators) == 2
+    assert set(result.table_ii) == {"uniform", "p0", "p1", "p2"}
+    assert all(0 <= v <= 100 for v in result.table_ii.values())
+    metrics = json.loads((smoke_run / "metrics.json").read_text())
+    for t in (0, 1):
+        m = metrics[f"round-{t}"]
+        assert m["grasps"] == 6 * 48 and 0 <= m["positives"] <= m["grasps"]
+        assert (smoke_run / f"round-{t}" / "ratio.pt").exists()
+    assert 0 <= metrics["occupancy"]["iou_heldout"] <= 1
+    # The grasps of round 1 come from p_1 (HMC on p_0 · r̂_0): every one inside the workspace.
+    from sbi_grasp.data.generate import load_dataset
+
+    data = load_dataset(smoke_run / "round-1" / "data")
+    assert np.all((data["grasps"][..., :3] >= 0) & (data["grasps"][..., :3] <= 0.3))
+    np.testing.assert_allclose(np.linalg.norm(data["grasps"][..., 3:], axis=-1), 1, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_resume_redoes_only_what_is_missing(smoke_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(smoke_run, run)
+    (run / "round-1" / "ratio.pt").unlink()
+    kept = run / "round-0" / "ratio.pt"
+    before = os.stat(kept).st_mtime_ns
+    result = run_snre(rounds=2, preset="smoke", run_dir=run, progress=False)
+    assert (run / "round-1" / "ratio.pt").exists()
+    assert os.stat(kept).st_mtime_ns == before
+    assert len(result.estimators) == 2
+    with pytest.raises(ValueError, match="another configuration"):
+        run_snre(rounds=2, preset="smoke", run_dir=run, progress=False, seed=1)
+
+
+@pytest.mark.slow
+def test_posterior_for_a_new_observation(smoke_run):
+    result = load_run(smoke_run)
+    from sbi_grasp.data.generate import load_dataset
+
+    points = load_dataset(smoke_run / "heldout" / "uniform")["points"][0]
+    post = result.posterior(points)
+    best = post.map(num_candidates=256, top_k=4, num_steps=20, seed=0, return_all=True)
+    assert best["grasp"].shape == (7,) and best["grasps"].shape == (4, 7)
+    assert torch.all(best["log_probs"][:-1] >= best["log_probs"][1:])
+    samples = post.sample(5, num_chains=8, warmup_steps=10, seed=0)
+    assert samples["x"].shape == (40, 3) and samples["q"].shape == (40, 4)
+    with pytest.raises(ValueError, match="no points"):
+        result.posterior(np.zeros((0, 3)))
+
+
+def test_bad_settings():
+    with pytest.raises(TypeError, match="unknown settings"):
+        run_snre(rounds=1, preset="smoke", run_dir="/nonexistent", epoch=3)
+    with pytest.raises(ValueError, match="preset"):
+        run_snre(rounds=1, preset="huge")
+    with pytest.raises(ValueError, match="no model file"):
+        SNREConfig(model="no_such_model")
