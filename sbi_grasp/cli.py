@@ -11,8 +11,15 @@ __all__ = ["main"]
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="sbi-grasp")
-def main() -> None:
+@click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
+              envvar="SBI_GRASP_THREADS",
+              help="torch threads of this process (the MAP and HMC inner loops run on small "
+                   "batches: one thread is fastest, and several oversubscribe a busy machine)")
+def main(threads: int) -> None:
     """Grasp planning by simulation-based Bayesian inference."""
+    import torch
+
+    torch.set_num_threads(threads)
 
 
 @main.command()
@@ -61,12 +68,36 @@ def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--objects", default=None, help="folder of object URDFs (default: embedded set)")
 @click.option("--gui", is_flag=True, help="open the pybullet GUI")
-def demo(out, seed, objects, gui) -> None:
-    """Build a packed scene, observe it, execute grasps and write a picture of it all."""
+@click.option("--planner", type=click.Choice(["model", "heuristic"]), default="model",
+              show_default=True, help="the shipped 6-DoF model's MAP, or the top-down heuristic")
+@click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="a run directory or model folder instead of the shipped model")
+def demo(out, seed, objects, gui, planner, model_dir) -> None:
+    """Sample a packed scene, plan with the trained model, execute, and draw it all."""
     from sbi_grasp.demo import run_demo
 
-    summary = run_demo(out, seed=seed, objects=objects, gui=gui)
-    click.echo(summary)
+    if planner == "heuristic":
+        click.echo(run_demo(out, seed=seed, objects=objects, gui=gui))
+        return
+    from inference.models_store import load_trained
+    from inference.posterior import sites_to_grasps
+
+    try:
+        trained = load_trained(model_dir)
+    except FileNotFoundError as err:
+        raise click.ClickException(f"{err}; or run `sbi-grasp demo --planner heuristic`") from err
+
+    def plan(points, rng):
+        res = trained.posterior(points).map(seed=int(rng.integers(2**31 - 1)), return_all=True)
+        return res["grasps"].double().numpy()
+
+    def samples(points):
+        s = trained.posterior(points).sample(4, num_chains=32, warmup_steps=30, seed=seed)
+        return sites_to_grasps(s["x"], s["q"]).double().numpy()
+
+    click.echo(run_demo(out, seed=seed, objects=objects, gui=gui, planner=plan, max_grasps=1,
+                        planner_name="MAP of the shipped 6-DoF model",
+                        posterior_samples=samples))
 
 
 @main.command()

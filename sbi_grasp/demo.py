@@ -10,6 +10,7 @@ model's MAP planner in the full pipeline); the default is the top-down heuristic
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -43,8 +44,15 @@ def draw_grasps(ax, grasps: np.ndarray, colors, linewidth: float = 2.0) -> None:
 
 def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui: bool = False,
              n_objects: int = 5, planner: Callable | None = None, max_grasps: int = 5,
-             planner_name: str = "top-down heuristic") -> str:
-    """Run the demo and write ``scene.png`` under ``out``; returns a printable summary."""
+             planner_name: str = "top-down heuristic",
+             posterior_samples: Callable | None = None) -> str:
+    """Run the demo and write ``scene.png`` under ``out``; returns a printable summary.
+
+    Args:
+        planner: ``(points, rng) -> grasps (K, 7)`` ranked best first; the first
+            ``max_grasps`` are executed, each from the same settled scene.
+        posterior_samples: optional ``points -> grasps (M, 7)`` drawn in the picture.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -76,10 +84,13 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
         depth = DexNoise().apply(depth, np.random.default_rng(scene.latent.noise_seed))
         rgb = render_rgb(world, intr, T_world_cam)
         points = point_cloud(depth, intr.K, T_world_cam, rng=rng)
+        t0 = time.perf_counter()
         if planner is None:
             grasps = top_down_candidates(points)[:max_grasps]
         else:
             grasps = np.asarray(planner(points, rng))[:max_grasps]
+        plan_seconds = time.perf_counter() - t0
+        samples = None if posterior_samples is None else np.asarray(posterior_samples(points))
         outcomes = GraspSimulator(world).execute(grasps, scene.object_ids,
                                                  **scene.grasp_dynamics())
     finally:
@@ -92,8 +103,13 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
     ax0.axis("off")
     ax1 = fig.add_subplot(1, 3, 2, projection="3d")
     ax1.scatter(points[:, 0], points[:, 1], points[:, 2], s=1, c=points[:, 2], cmap="viridis")
+    if samples is not None and len(samples):
+        ax1.scatter(samples[:, 0], samples[:, 1], samples[:, 2], s=6, c="tab:orange",
+                    label="posterior samples (x)")
+        draw_grasps(ax1, samples[:8], ["tab:orange"] * min(8, len(samples)), linewidth=0.8)
+        ax1.legend(loc="upper left", fontsize=7)
     colors = ["tab:green" if s else "tab:red" for s in outcomes.success]
-    draw_grasps(ax1, grasps, colors)
+    draw_grasps(ax1, grasps, colors, linewidth=2.5)
     ax1.set(xlim=(0, 0.3), ylim=(0, 0.3), zlim=(0, 0.3), xlabel="x", ylabel="y", zlabel="z")
     ax1.set_title(f"point cloud and {planner_name} grasps\n(green: lifted, red: failed)")
     ax2 = fig.add_subplot(1, 3, 3)
@@ -107,7 +123,8 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     tmp.replace(path)
-    lines = [f"grasp {i}: {REASONS[r]}" for i, r in enumerate(outcomes.reason)]
+    lines = [f"planner: {planner_name} ({plan_seconds:.2f} s)"]
+    lines += [f"grasp {i}: {REASONS[r]}" for i, r in enumerate(outcomes.reason)]
     rate = outcomes.success.mean() if len(grasps) else 0.0
     return "\n".join([*lines, f"{int(outcomes.success.sum())}/{len(grasps)} lifted "
                       f"({100 * rate:.0f} %); picture: {path}"])
