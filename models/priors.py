@@ -12,8 +12,10 @@ Orientation priors (q ∈ S³ scalar-last, or u ∈ S¹ for top-down grasps):
 
 * :class:`~models.sphere.UniformSphere` — the paper's uniform prior on S³ (or S¹).
 * :func:`top_down_orientation` — a von Mises–Fisher prior on S³ concentrated around the top-down
-  hand orientation: a legitimate prior when the user knows grasps come from above (the posterior
-  is always relative to the prior the model states).
+  hand orientation (it favours one yaw as well).
+* :class:`TopDownApproach` — the approach axis (hand z) von Mises–Fisher around straight down on
+  S², the rotation about it uniform: p(q) ∝ exp(κ a(q)·(−e_z)). Legitimate priors when the user
+  knows grasps come from above (the posterior is always relative to the prior the model states).
 """
 
 from __future__ import annotations
@@ -25,10 +27,10 @@ from pyro.distributions import Uniform, constraints
 from pyro.distributions.torch_distribution import TorchDistribution
 
 from models.sphere import UniformSphere, VonMisesFisher
-from sbi_grasp.geometry import TOP_DOWN, Workspace
+from sbi_grasp.geometry import TOP_DOWN, Workspace, matrix_to_quat
 
 __all__ = ["OccupancyPrior", "uniform_position", "uniform_orientation", "top_down_orientation",
-           "UniformSphere", "VonMisesFisher"]
+           "TopDownApproach", "top_down_approach", "UniformSphere", "VonMisesFisher"]
 
 
 class OccupancyPrior(TorchDistribution):
@@ -109,3 +111,55 @@ def uniform_orientation(dim: int = 4) -> UniformSphere:
 def top_down_orientation(kappa: float = 10.0) -> VonMisesFisher:
     """von Mises–Fisher on S³ around the top-down hand orientation, concentration ``kappa``."""
     return VonMisesFisher(torch.tensor(TOP_DOWN), torch.tensor(float(kappa)))
+
+
+class TopDownApproach(TorchDistribution):
+    """Hand orientations q ∈ S³ whose approach axis is von Mises–Fisher around straight down.
+
+    With a(q) the hand's z axis (third column of R(q)) and μ = (0, 0, −1),
+
+        log p(q) = log κ − log sinh κ + κ a·μ − log(2π²)   (w.r.t. area on S³),
+
+    i.e. a ~ vMF(μ, κ) on S² and the rotation about a uniform; invariant to q → −q. Sampled
+    exactly (Wood's vMF sampler on S², then a uniform spin).
+    """
+
+    arg_constraints = {}
+    support = constraints.sphere
+    has_rsample = False
+
+    def __init__(self, kappa: float = 12.0, batch_shape=torch.Size(), validate_args=None) -> None:
+        if not kappa > 0:
+            raise ValueError(f"kappa must be positive, got {kappa}")
+        self.kappa = float(kappa)
+        super().__init__(torch.Size(batch_shape), torch.Size([4]), validate_args=validate_args)
+
+    def expand(self, batch_shape, _instance=None):
+        return TopDownApproach(self.kappa, batch_shape)
+
+    def log_prob(self, q: torch.Tensor) -> torch.Tensor:
+        k = self.kappa
+        a_dot_mu = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)  # −R_zz: a·(−e_z)
+        log_sinh = k + math.log1p(-math.exp(-2 * k)) - math.log(2)
+        return math.log(k) - log_sinh + k * a_dot_mu - math.log(2 * math.pi**2)
+
+    @torch.no_grad()
+    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+        shape = torch.Size(sample_shape) + self.batch_shape
+        n = max(1, shape.numel())
+        a = VonMisesFisher(torch.tensor([0.0, 0.0, -1.0]), torch.tensor(self.kappa)).sample((n,))
+        helper = torch.where((a[:, :1].abs() < 0.9), torch.tensor([[1.0, 0.0, 0.0]]),
+                             torch.tensor([[0.0, 1.0, 0.0]]))
+        e1 = torch.linalg.cross(a, helper)
+        e1 = e1 / e1.norm(dim=-1, keepdim=True)
+        e2 = torch.linalg.cross(a, e1)
+        psi = torch.rand(n, 1) * 2 * math.pi
+        y = torch.cos(psi) * e1 + torch.sin(psi) * e2
+        x = torch.linalg.cross(y, a)
+        R = torch.stack([x, y, a], -1)
+        return matrix_to_quat(R).reshape(shape + (4,))
+
+
+def top_down_approach(kappa: float = 12.0) -> TopDownApproach:
+    """Approach axis concentrated around straight down (concentration ``kappa``), any yaw."""
+    return TopDownApproach(kappa)

@@ -156,3 +156,32 @@ def test_bad_inputs():
         UniformSphere(4, validate_args=True).log_prob(torch.ones(4))
     with pytest.raises(ValueError, match="order"):
         log_bessel_iv(-1.0, torch.tensor(1.0))
+
+
+def test_top_down_approach_prior():
+    """Exact sampler and density of the approach prior agree; q → −q invariant; normalised."""
+    import math
+
+    from models.priors import TopDownApproach
+    from sbi_grasp.geometry import quat_to_matrix
+
+    kappa = 12.0
+    d = TopDownApproach(kappa)
+    q = d.sample((20000,))
+    assert q.shape == (20000, 4)
+    torch.testing.assert_close(q.norm(dim=-1), torch.ones(20000))
+    a = quat_to_matrix(q)[:, :, 2]
+    # a·(−e_z) of vMF on S² has mean coth κ − 1/κ; its sd < 0.1 → 5 SE of 20000 ≈ 0.004
+    mean = 1 / math.tanh(kappa) - 1 / kappa
+    assert abs(float(-a[:, 2].mean()) - mean) < 0.004
+    # the spin about the approach axis is uniform: the finger direction's x-y angle
+    y = quat_to_matrix(q)[:, :, 1]
+    ang = torch.atan2(y[:, 1], y[:, 0])
+    counts = torch.histc(ang, bins=8, min=-math.pi, max=math.pi)
+    assert float(((counts - 2500) ** 2 / 2500).sum()) < 30  # χ²(7): p ≈ 1e-4
+    torch.testing.assert_close(d.log_prob(q), d.log_prob(-q))
+    # normalised on S³: Monte Carlo under the uniform distribution (area 2π²)
+    u = torch.randn(400000, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    u = u / u.norm(dim=-1, keepdim=True)
+    integral = float(d.log_prob(u).exp().mean() * 2 * math.pi**2)
+    assert abs(integral - 1) < 0.05
