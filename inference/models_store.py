@@ -22,7 +22,7 @@ from inference.posterior import GraspPosterior
 
 __all__ = ["TrainedModel", "load_trained", "export_run", "shipped_model_dir", "SHIPPED"]
 
-SHIPPED = ("packed_6dof", "topdown_4dof")
+SHIPPED = ("packed_6dof", "packed_6dof_topdown", "topdown_4dof")
 
 
 @dataclass
