@@ -139,7 +139,7 @@ class TopDownApproach(TorchDistribution):
 
     def log_prob(self, q: torch.Tensor) -> torch.Tensor:
         k = self.kappa
-        a_dot_mu = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)  # −R_zz: a·(−e_z)
+        a_dot_mu = 2 * (q[..., 0] ** 2 + q[..., 1] ** 2) - 1  # a·(−e_z) = −R_zz
         log_sinh = k + math.log1p(-math.exp(-2 * k)) - math.log(2)
         return math.log(k) - log_sinh + k * a_dot_mu - math.log(2 * math.pi**2)
 

@@ -180,6 +180,15 @@ def test_top_down_approach_prior():
     counts = torch.histc(ang, bins=8, min=-math.pi, max=math.pi)
     assert float(((counts - 2500) ** 2 / 2500).sum()) < 30  # χ²(7): p ≈ 1e-4
     torch.testing.assert_close(d.log_prob(q), d.log_prob(-q))
+    # the density matches the sampler: the log-density gap between top-down (a = −e_z) and
+    # bottom-up (a = +e_z) is 2κ, and the sampled approach axes point down
+    top_down, bottom_up = torch.tensor([1.0, 0, 0, 0]), torch.tensor([0, 0, 0, 1.0])
+    assert float(d.log_prob(top_down) - d.log_prob(bottom_up)) == pytest.approx(2 * kappa)
+    lp = d.log_prob(q)
+    # E_p[log p] from the sampler equals the exact entropy term κ·E[a·μ] + log-normaliser
+    log_c = math.log(kappa) - (kappa + math.log1p(-math.exp(-2 * kappa)) - math.log(2)) \
+        - math.log(2 * math.pi**2)
+    assert abs(float(lp.mean()) - (log_c + kappa * mean)) < 0.05
     # normalised on S³: Monte Carlo under the uniform distribution (area 2π²)
     u = torch.randn(400000, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     u = u / u.norm(dim=-1, keepdim=True)
