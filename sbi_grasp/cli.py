@@ -69,7 +69,8 @@ def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed
 @click.option("--objects", default=None, help="folder of object URDFs (default: embedded set)")
 @click.option("--gui", is_flag=True, help="open the pybullet GUI")
 @click.option("--planner", type=click.Choice(["model", "heuristic"]), default="model",
-              show_default=True, help="the shipped 6-DoF model's MAP, or the top-down heuristic")
+              show_default=True,
+              help="the MAP of the shipped 6-DoF model (approach prior), or the heuristic")
 @click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="a run directory or model folder instead of the shipped model")
 def demo(out, seed, objects, gui, planner, model_dir) -> None:
@@ -83,7 +84,7 @@ def demo(out, seed, objects, gui, planner, model_dir) -> None:
     from inference.posterior import sites_to_grasps
 
     try:
-        trained = load_trained(model_dir)
+        trained = load_trained(model_dir, model="packed_6dof_topdown")
     except FileNotFoundError as err:
         raise click.ClickException(f"{err}; or run `sbi-grasp demo --planner heuristic`") from err
 
@@ -96,7 +97,7 @@ def demo(out, seed, objects, gui, planner, model_dir) -> None:
         return sites_to_grasps(s["x"], s["q"]).double().numpy()
 
     click.echo(run_demo(out, seed=seed, objects=objects, gui=gui, planner=plan, max_grasps=1,
-                        planner_name="MAP of the shipped 6-DoF model",
+                        planner_name=f"MAP of the 6-DoF model {trained.model}",
                         posterior_samples=samples))
 
 
@@ -174,7 +175,7 @@ def plan(points_file, model_dir, samples, out, seed) -> None:
         click.echo(f"written to {out}")
 
 
-_PLANNERS = ("map6", "map4", "sample6", "best-uniform", "best-p0", "heuristic")
+_PLANNERS = ("map6", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0", "heuristic")
 
 
 def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None):
@@ -191,6 +192,9 @@ def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None
     if name == "map4":
         t = load_trained(model_dir_4dof, model="topdown_4dof")
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
+    if name == "map6-topdown":
+        t = load_trained(None, model="packed_6dof_topdown")
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF (approach prior)")
     t = load_trained(model_dir, model="packed_6dof")
     if name == "map6":
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
