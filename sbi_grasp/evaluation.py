@@ -114,12 +114,14 @@ def summarize_rounds(rounds: Sequence[RoundRecord]) -> SeedResult:
 
 
 def run_round(world, planner: Planner, objects, rng: np.random.Generator,
-              config: ClutterConfig, *, execute: Callable | None = None) -> RoundRecord:
+              config: ClutterConfig, *, execute: Callable | None = None,
+              settle_steps: int = 120) -> RoundRecord:
     """One clutter-removal round on ``world`` (see the module docstring).
 
     Args:
         execute: ``(scene, grasp (7,)) -> (success, reason, grasped_body)``; the default
             executes the grasp in the simulator and leaves the world as the grasp left it.
+        settle_steps: physics steps after each attempt (the grasped object removed first).
     """
     from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.camera import (
@@ -164,12 +166,13 @@ def run_round(world, planner: Planner, objects, rng: np.random.Generator,
             break
         success, reason, body = execute(scene, np.asarray(grasps[0], float))
         record.attempts += 1
+        if success:  # the lifted object leaves before the rest settles under gravity
+            scene.remove_object(body)
+        world.step(settle_steps)
         record.reasons.append(reason)
         if success:
             record.successes += 1
             record.removed += 1
-            if body in scene.object_ids:
-                scene.remove_object(body)
             consecutive = 0
         else:
             consecutive += 1
@@ -190,17 +193,12 @@ def _drop_fallen(scene) -> None:
             scene.remove_object(body)
 
 
-def _execute_in_place(sim, scene, grasp: np.ndarray, settle_steps: int = 120
-                      ) -> tuple[bool, str, int]:
-    """Execute one grasp and let the scene evolve; the lifted object is removed by the caller."""
+def _execute_in_place(sim, scene, grasp: np.ndarray) -> tuple[bool, str, int]:
+    """Execute one grasp and leave the world as it left it (the caller removes and settles)."""
     from sbi_grasp.sim.gripper import REASONS
 
     out = sim.execute(grasp[None], scene.object_ids, keep_state=True, **scene.grasp_dynamics())
-    success, body = bool(out.success[0]), int(out.grasped[0])
-    if success:
-        scene.remove_object(body)
-    scene.world.step(settle_steps)
-    return success, REASONS[int(out.reason[0])], body
+    return bool(out.success[0]), REASONS[int(out.reason[0])], int(out.grasped[0])
 
 
 def clutter_removal(planner: Planner, config: ClutterConfig, seed: int = 0, *,

@@ -107,7 +107,6 @@ class SceneSimulator:
                  gui: bool = False) -> None:
         from sbi_grasp.sim.assets import object_set
         from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise
-        from sbi_grasp.sim.gripper import GraspSimulator
         from sbi_grasp.sim.world import World
 
         self.config = config
@@ -116,7 +115,6 @@ class SceneSimulator:
         self.intrinsics = CameraIntrinsics()
         self.noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
         self.world = World(gui=gui)
-        self._grasp_simulator_cls = GraspSimulator
 
     def close(self) -> None:
         self.world.close()
@@ -164,8 +162,11 @@ class SceneSimulator:
         }
 
     def _execute(self, scene, grasps: np.ndarray):
-        sim = self._grasp_simulator_cls(self.world)
-        return sim.execute(grasps, scene.object_ids, **scene.grasp_dynamics())
+        from sbi_grasp.sim.gripper import GraspSimulator
+
+        # world.reset() in observe() removed the previous scene's hand: load it anew
+        return GraspSimulator(self.world).execute(grasps, scene.object_ids,
+                                                  **scene.grasp_dynamics())
 
     def simulate_shard(self, k: int, root: str | Path) -> Path:
         """Simulate the scenes of shard ``k`` and write it atomically under ``root``."""
