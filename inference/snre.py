@@ -92,7 +92,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                   grasps_per_scene=48, members=2, epochs=2, heldout_scenes=3,
                   heldout_grasps=48, hmc_chains=16, hmc_warmup=10, hmc_steps=4),
     # One workstation, about two hours on 2 cores.
-    "default": dict(occupancy_scenes=160, occupancy_epochs=20, scenes_per_round=240,
+    "default": dict(occupancy_scenes=480, occupancy_epochs=30, scenes_per_round=240,
                     grasps_per_scene=200, members=5, epochs=15, heldout_scenes=30,
                     heldout_grasps=150, hmc_chains=50, hmc_warmup=20, hmc_steps=4,
                     scenes_per_shard=8, workers=2),

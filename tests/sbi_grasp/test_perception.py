@@ -20,6 +20,7 @@ from sbi_grasp.perception import (
     point_cloud,
     resample_points,
     sample_surface,
+    table_depth_scale,
     winding_number,
 )
 from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, look_at, render_depth
@@ -191,13 +192,55 @@ def test_resample_points():
 def test_object_points_segmentation():
     ws = Workspace()
     pts = np.array([[0.1, 0.1, 0.05],     # on the table
-                    [0.1, 0.1, 0.054],    # within the 5 mm margin
-                    [0.1, 0.1, 0.056],    # object
+                    [0.1, 0.1, 0.059],    # within the 1 cm margin
+                    [0.1, 0.1, 0.061],    # object
                     [0.35, 0.1, 0.1],     # outside the workspace
                     [0.2, 0.2, 0.29]])    # object
     np.testing.assert_array_equal(object_points(pts, ws), pts[[2, 4]])
     with pytest.raises(ValueError, match="table_margin"):
         object_points(pts, ws, table_margin=-1.0)
+
+
+@pytest.mark.parametrize("alpha", [0.93, 1.0, 1.06])
+def test_depth_scale_is_measured_on_the_table_and_undone(table_world, alpha):
+    # A 12 cm cube on the table, seen from 0.7 m; the whole depth image scaled by alpha (the
+    # Dex Gamma factor). A 7 % scale moves the table top by ~3 cm: a fixed-height cut would keep
+    # the whole table (alpha < 1) or cut the cube's base off (alpha > 1).
+    half = (0.06, 0.06, 0.06)
+    box = add_box(table_world.p, half, (0.15, 0.15, TABLE_TOP + half[2]))
+    try:
+        intr = CameraIntrinsics()
+        T = look_at((0.45, 0.0, 0.6), (0.15, 0.15, 0.05))
+        depth = render_depth(table_world, intr, T)
+    finally:
+        table_world.remove_body(box)
+    pts = depth_to_points(depth * alpha, intr.K, T)
+    # Rendering is exact to ~0.1 mm at 0.7 m, i.e. ~1e-4 in scale.
+    assert table_depth_scale(pts, T[:3, 3]) == pytest.approx(alpha, abs=5e-4)
+    cloud = point_cloud(depth * alpha, intr.K, T, np.random.default_rng(0))
+    # Every point is on the cube: inside its box up to 2 mm, none on the table.
+    lo = np.array([0.09, 0.09, TABLE_TOP]) - 0.002
+    hi = np.array([0.21, 0.21, TABLE_TOP + 0.12]) + 0.002
+    assert ((cloud >= lo) & (cloud <= hi)).all()
+    assert cloud[:, 2].max() == pytest.approx(TABLE_TOP + 0.12, abs=0.002)
+    raw = point_cloud(depth * alpha, intr.K, T, np.random.default_rng(0), correct_scale=False)
+    if alpha < 1:  # uncorrected, the raised table floods the cloud
+        assert (raw[:, 2] < TABLE_TOP + 0.045).mean() > 0.5
+    # The table is the lowest surface: it wins over the cube's lid with twice its points.
+    true = depth_to_points(depth, intr.K, T)
+    on_table, on_lid = true[:, 2] < TABLE_TOP + 1e-3, true[:, 2] > TABLE_TOP + 0.12 - 1e-3
+    inside = ((true[:, :2] > 0.03) & (true[:, :2] < 0.27)).all(1)  # scaled, still above it
+    table_idx = np.flatnonzero(on_table & inside)
+    few = np.random.default_rng(1).choice(table_idx, on_lid.sum() // 2, replace=False)
+    assert len(few) >= 500
+    subset = np.concatenate([pts[on_lid], pts[few]])
+    assert table_depth_scale(subset, T[:3, 3]) == pytest.approx(alpha, abs=5e-4)
+    # Too few points to agree on a table: no estimate (and the cloud is left as it is).
+    assert table_depth_scale(pts[few[:400]], T[:3, 3]) is None
+    with pytest.raises(ValueError, match="above the table"):
+        table_depth_scale(pts, (0.1, 0.1, 0.0))
+    with pytest.raises(ValueError, match="camera_position"):
+        table_depth_scale(pts, (0.1, 0.1))
 
 
 def test_check_point_cloud():
