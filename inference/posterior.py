@@ -13,7 +13,6 @@ With no ratios it is the prior p_0 itself.
 
 from __future__ import annotations
 
-import functools
 import importlib
 from collections.abc import Sequence
 from types import ModuleType
@@ -25,6 +24,7 @@ from pyro import poutine
 
 from models.context import GraspContext, learned_likelihood
 from sbi_grasp.geometry import quat_to_matrix, yaw_to_quat
+from sbi_grasp.nets.ratio import BoundRatios, RatioEnsemble, RatioEstimator
 
 __all__ = ["GraspPosterior", "load_model_module", "sites_to_grasps", "grasps_to_sites"]
 
@@ -69,7 +69,8 @@ class GraspPosterior:
     Args:
         points: the point cloud ``(2048, 3)`` in F_S.
         occupancy: a trained :class:`~sbi_grasp.nets.convonet.ConvOccupancyNet`.
-        ratios: ratio ensembles of the rounds used (empty: the prior p_0).
+        ratios: ratio ensembles of the rounds used (empty: the prior p_0); a single
+            :class:`~sbi_grasp.nets.ratio.RatioEstimator` counts as an ensemble of one.
         model: the model file (module or name).
     """
 
@@ -93,15 +94,32 @@ class GraspPosterior:
             self.planes = self.occupancy.encode(pts[None])
         self.context = GraspContext(planes=self.planes, occupancy=self.occupancy)
         self.S = torch.tensor(1.0)
+        # The rounds' ensembles bound to this scene, those of one member configuration together.
+        # A lone estimator (an ensemble member) is an ensemble of one: log r̂ = log r.
+        groups: list[list[RatioEnsemble]] = []
+        for r in self.ratios:
+            if isinstance(r, RatioEstimator):
+                r = RatioEnsemble([r])
+            if groups and groups[-1][0].config.member == r.config.member:
+                groups[-1].append(r)
+            else:
+                groups.append([r])
+        self._bound = [BoundRatios(g, self.planes) for g in groups]
 
     # ----------------------------------------------------------------------------- densities
     def _ratio_fns(self):
-        return [functools.partial(self._member_ratio, r) for r in self.ratios]
+        return [self._bound_ratio(b) for b in self._bound]
 
-    def _member_ratio(self, ensemble, h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
-        flat = h.reshape(-1, h.shape[-1])
-        out = ensemble(self.planes, flat, s.reshape(-1).expand(len(flat)))
-        return out.reshape(h.shape[:-1])
+    @staticmethod
+    def _bound_ratio(bound: BoundRatios):
+        def log_ratio(h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+            flat = h.reshape(-1, h.shape[-1])
+            return bound(flat, s.reshape(-1).expand(len(flat))).reshape(h.shape[:-1])
+        return log_ratio
+
+    def log_ratio(self, h: torch.Tensor) -> torch.Tensor:
+        """``Σ_k log r̂_k(S=1 | h, P)`` of the rounds used, ``h (*, 7|5)`` → ``(*)``."""
+        return sum(fn(h, self.S) for fn in self._ratio_fns())
 
     def conditioned_model(self):
         """The model conditioned on S=1 with the learned likelihood: ``fn()`` for Pyro."""
@@ -171,7 +189,7 @@ class GraspPosterior:
             return {k: v[:num_chains] for k, v in prior.items()}
         with torch.no_grad():
             h = self.module.to_grasp(prior["x"], prior["q"])
-            logw = sum(self._member_ratio(r, h, self.S) for r in self.ratios)
+            logw = self.log_ratio(h)
         gen = torch.Generator().manual_seed(0 if seed is None else seed)
         idx = torch.multinomial(torch.softmax(logw, 0), num_chains, replacement=True,
                                 generator=gen)

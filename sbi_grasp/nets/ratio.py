@@ -30,6 +30,12 @@ then fully connected layers (ReLU) to the logit.
 Ensemble (eq. 11):  ``r̂ = (1/n) Σ_i r_i``, i.e. ``log r̂ = logsumexp_i(log r_i) - log n``. The
 members share one frozen occupancy encoder: the planes are computed once per scene; the window
 grids and ψ, which hold no parameters, once per grasp for all members.
+
+Inference (:class:`BoundRatios`): a planner evaluates ``Σ_k log r̂_k`` of every round's ensemble
+on one scene thousands of times (MAP steps, HMC leapfrogs). Bound to the scene, the members of
+all rounds run as one network: the projected planes and the fused convolution and
+fully-connected weights are computed once, the windows are resampled once for all members, and
+the members' heads run as batched matrix products.
 """
 
 from __future__ import annotations
@@ -60,6 +66,7 @@ __all__ = [
     "GraspInputs",
     "RatioEstimator",
     "RatioEnsemble",
+    "BoundRatios",
     "check_grasps",
     "check_outcomes",
 ]
@@ -516,3 +523,108 @@ class RatioEnsemble(nn.Module):
         """``log r̂(S | h, o, P)``: ``(*h.shape[:-1])``; arguments as ``RatioEstimator.forward``."""
         logs = self.member_log_ratios(planes, h, S, occupancy_features, validate=validate)
         return torch.logsumexp(logs, 0) - math.log(len(self.members))
+
+
+class BoundRatios:
+    """``Σ_k log r̂_k(S | h, o, P)`` of frozen ensembles (one per round) bound to one scene.
+
+    Numerically the sum of ``ensemble(planes, h, S)`` over ``ensembles`` (up to float rounding),
+    differentiable in ``h``; the ensembles' weights and the planes are treated as constants
+    (inference only: train with :class:`RatioEnsemble`). Everything that depends on the scene
+    and the weights alone is computed here, once.
+
+    Args:
+        ensembles: :class:`RatioEnsemble` s whose members share one :class:`RatioConfig`.
+        planes: the encoded scene(s) (``Planes`` of batch ``B``).
+        chunk_size: grasps per internal pass (as :class:`RatioEnsemble`).
+    """
+
+    def __init__(self, ensembles: Sequence[RatioEnsemble], planes: Planes,
+                 chunk_size: int = 512) -> None:
+        ensembles = list(ensembles)
+        if not ensembles or not all(isinstance(e, RatioEnsemble) for e in ensembles):
+            raise TypeError("BoundRatios needs one or more RatioEnsemble instances")
+        if not _pos_int(chunk_size):
+            raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
+        members = [m for e in ensembles for m in e.members]
+        first = members[0]
+        for k, e in enumerate(ensembles[1:], 1):
+            if e.members[0].config != first.config:
+                raise ValueError(f"ensemble {k} has a different member configuration from "
+                                 "ensemble 0; bind them separately")
+        first._check_planes(planes)
+        self.config = cfg = first.config
+        self.planes = planes
+        self.chunk_size = chunk_size
+        self.sizes = [len(e.members) for e in ensembles]
+        self._first = first
+        n_planes, n = len(cfg.planes), len(members)
+        with torch.no_grad():
+            projected = [m.project_planes(planes) for m in members]
+            self._stacked = [torch.cat([p[j] for p in projected], 1) for j in range(n_planes)]
+            # Grouped convolutions, a group per (plane, member): channel order (plane, member).
+            self._convs = []
+            for layer in (1, 3):
+                convs = [m.local[layer] for m in members]
+                weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
+                                    for j in range(n_planes) for c in convs], 0)
+                bias = torch.cat([c.bias.chunk(n_planes, 0)[j]
+                                  for j in range(n_planes) for c in convs], 0)
+                self._convs.append((weight.contiguous(), bias.contiguous()))
+            linears = [[layer for layer in m.head_mlp if isinstance(layer, nn.Linear)]
+                       for m in members]
+            k3 = cfg.conv_channels[2]
+            r_out = math.ceil(math.ceil(cfg.crop_resolution / 2) / 2)
+            self._local_dim = n_planes * k3 * r_out * r_out
+            w1 = torch.stack([lin[0].weight for lin in linears])  # (n, out, in)
+            # First layer: the local features differ per member, [ψ, grasp, s] are shared.
+            self._w1_local = w1[..., :self._local_dim].transpose(1, 2).contiguous()
+            self._w1_shared = w1[..., self._local_dim:].reshape(
+                n * w1.shape[1], -1).t().contiguous()  # (shared_in, n * out)
+            self._b1 = torch.stack([lin[0].bias for lin in linears]).unsqueeze(1)
+            self._layers = [(torch.stack([lin[i].weight for lin in linears]).transpose(1, 2)
+                             .contiguous(),
+                             torch.stack([lin[i].bias for lin in linears]).unsqueeze(1))
+                            for i in range(1, len(linears[0]))]
+        self._n = n
+
+    def member_log_ratios(self, h: Tensor, S: Tensor | float | bool = 1, *,
+                          validate: bool = True) -> Tensor:
+        """Every member's ``log r_i`` of every ensemble, concatenated: ``(n_total, *lead)``."""
+        cfg = self.config
+        if validate:
+            S = check_outcomes(S)
+            check_grasps(h, cfg.dof, cfg.workspace_size)
+        h3, lead = _to_scene_batch(h.to(self._first._dtype), self.planes.batch_size, "grasps")
+        Bp, L = h3.shape[:2]
+        S3 = torch.broadcast_to(torch.as_tensor(S).to(h.device), lead).reshape(Bp, L)
+        step = max(1, self.chunk_size // Bp)
+        out = [self._chunk(h3[:, i:i + step], S3[:, i:i + step]) for i in range(0, L, step)]
+        return torch.cat(out, -1).reshape(self._n, *lead)
+
+    def _chunk(self, h3: Tensor, S3: Tensor) -> Tensor:
+        cfg = self.config
+        inputs = self._first.prepare(self.planes, h3, None, validate=False)
+        n_planes, n = len(cfg.planes), self._n
+        x = F.relu(torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
+                              for p, grid in zip(self._stacked, inputs.grids, strict=True)], 1))
+        for weight, bias in self._convs:
+            x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1, groups=n_planes * n))
+        N = x.shape[0]
+        local = x.reshape(N, n_planes, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
+        s = (2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0)
+        shared = torch.cat([inputs.psi, inputs.grasp, s], -1) @ self._w1_shared  # (N, n * out)
+        z = torch.baddbmm(self._b1, local, self._w1_local)
+        z = z + shared.reshape(N, n, -1).transpose(0, 1)
+        for weight, bias in self._layers:
+            z = torch.baddbmm(bias, F.relu(z), weight)
+        return z.squeeze(-1).reshape(n, *inputs.shape)
+
+    def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
+                 validate: bool = True) -> Tensor:
+        """``Σ_k log r̂_k(S | h, o, P)``: ``(*h.shape[:-1])``."""
+        logs = self.member_log_ratios(h, S, validate=validate)
+        total = 0
+        for part, size in zip(logs.split(self.sizes, 0), self.sizes, strict=True):
+            total = total + torch.logsumexp(part, 0) - math.log(size)
+        return total

@@ -9,6 +9,7 @@ import torch
 from sbi_grasp.geometry import quat_to_matrix, random_quat
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig, sample_plane_features
 from sbi_grasp.nets.ratio import (
+    BoundRatios,
     RatioConfig,
     RatioEnsemble,
     RatioEnsembleConfig,
@@ -139,6 +140,38 @@ def test_ensemble_is_log_mean_of_member_ratios(planes):
     # Members start from different seeds.
     w = [m.head_mlp[0].weight for m in ens.members]
     assert not torch.equal(w[0], w[1])
+
+
+@pytest.mark.parametrize("cfg", [CFG6, CFG4], ids=["6dof", "4dof"])
+def test_bound_ratios_equal_the_sum_of_ensembles(planes, cfg):
+    # Two rounds' ensembles (3 and 2 members, chunked in passes of 7 grasps) bound to scenes.
+    ens = [RatioEnsemble.from_config(RatioEnsembleConfig(cfg, n), seed=10 * n).eval()
+           for n in (3, 2)]
+    for e in ens:
+        e.requires_grad_(False)
+    pl = planes.select(torch.tensor([0, 2]))
+    bound = BoundRatios(ens, pl, chunk_size=14)
+    h = grasps(2 * 20, 8, cfg.dof).reshape(2, 20, cfg.grasp_dim).requires_grad_(True)
+    S = torch.tensor([0.0, 1.0]).repeat(10)
+    reference = ens[0](pl, h, S) + ens[1](pl, h, S)
+    out = bound(h, S)
+    assert out.shape == (2, 20)
+    # Same arithmetic regrouped: equal to float32 rounding.
+    torch.testing.assert_close(out, reference, atol=1e-5, rtol=0)
+    g_ref, = torch.autograd.grad(reference.sum(), h)
+    g, = torch.autograd.grad(out.sum(), h)
+    torch.testing.assert_close(g, g_ref, atol=1e-5, rtol=1e-4)
+    members = bound.member_log_ratios(h.detach(), S)
+    torch.testing.assert_close(members[3:], ens[1].member_log_ratios(pl, h.detach(), S),
+                               atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="NaN"):
+        bound(torch.full_like(h, float("nan")))
+    other = RatioEnsemble.from_config(RatioEnsembleConfig(
+        RatioConfig.for_occupancy(OCC, dof=cfg.dof, conv_channels=(4, 4, 4), hidden=(16,)), 2))
+    with pytest.raises(ValueError, match="different member configuration"):
+        BoundRatios([ens[0], other], pl)
+    with pytest.raises(TypeError, match="RatioEnsemble"):
+        BoundRatios([], pl)
 
 
 def test_ensemble_refuses_mixed_configurations():
