@@ -178,7 +178,17 @@ def plan(points_file, model_dir, samples, out, seed) -> None:
 _PLANNERS = ("map6", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0", "heuristic")
 
 
-def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None):
+def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None,
+                  collision_check: bool = False):
+    planner = _make_base_planner(name, model_dir, model_dir_4dof)
+    if collision_check:
+        from sbi_grasp.collision import CollisionCheckedPlanner
+
+        planner = CollisionCheckedPlanner(planner)
+    return planner
+
+
+def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None):
     from inference.models_store import load_trained
     from inference.planner import (
         BestOfProposalPlanner,
@@ -223,10 +233,13 @@ def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None
 @click.option("--require-reachability", is_flag=True,
               help="also run every planner behind the arm's IK and path check (Panda arm), and "
                    "report both")
+@click.option("--collision-check", is_flag=True,
+              help="also run every planner with its candidates checked against the observed "
+                   "cloud and the table (predicted-free first), and report both")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="write every round's record to this JSON file")
 def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placement_attempts,
-             model_dir, model_dir_4dof, require_reachability, out) -> None:
+             model_dir, model_dir_4dof, require_reachability, collision_check, out) -> None:
     """Clutter removal in the packed scenario (Table I): GSR, DR and planning time."""
     import json
 
@@ -239,13 +252,17 @@ def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placemen
                            placement_attempts=placement_attempts)
     results = {}
     for name in planners:
-        variants = [(name, _make_planner(name, model_dir, model_dir_4dof))]
-        if require_reachability:
-            from sbi_grasp.reach import ReachablePlanner, panda_arm
+        checks = [False, True] if collision_check else [False]
+        variants = []
+        for checked in checks:
+            key = f"{name}+cc" if checked else name
+            variants.append((key, _make_planner(name, model_dir, model_dir_4dof, checked)))
+            if require_reachability:
+                from sbi_grasp.reach import ReachablePlanner, panda_arm
 
-            inner = _make_planner(name, model_dir, model_dir_4dof)
-            variants.append((f"{name}+reach", ReachablePlanner(inner, panda_arm(),
-                                                              max_candidates=3)))
+                inner = _make_planner(name, model_dir, model_dir_4dof, checked)
+                variants.append((f"{key}+reach", ReachablePlanner(inner, panda_arm(),
+                                                                  max_candidates=3)))
         for key, planner in variants:
             per_seed = [clutter_removal(planner, config, seed=s) for s in range(seeds)]
             gsr = np.array([r.gsr for r in per_seed]) * 100

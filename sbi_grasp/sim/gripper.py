@@ -344,6 +344,15 @@ class GraspSimulator:
         self._local_corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")
                                        ).reshape(3, -1).T - self._T_park_tcp[:3, 3]
 
+    def link_boxes(self) -> np.ndarray:
+        """``(K, 2, 3)`` axis-aligned boxes (min, max) around each link of the open hand, in the
+        TCP frame (read at the park pose, whose rotation is the identity; they include
+        pybullet's ~1 mm AABB margin)."""
+        self._park()
+        links = [-1, *range(self._p.getNumJoints(self.body))]
+        boxes = np.array([self._p.getAABB(self.body, j) for j in links])
+        return boxes - self._T_park_tcp[:3, 3]
+
     def _hand_aabb(self) -> tuple[np.ndarray, np.ndarray]:
         links = [-1, *range(self._p.getNumJoints(self.body))]
         boxes = np.array([self._p.getAABB(self.body, j) for j in links])

@@ -35,10 +35,11 @@ def test_demo_plans_with_the_shipped_model(tmp_path):
 def test_short_evaluation_with_the_shipped_model(tmp_path):
     out = tmp_path / "eval.json"
     res = _run(["evaluate", "--planner", "map6", "--planner", "heuristic", "--rounds", "2",
-                "--n-objects", "2", "--out", str(out)], cwd=tmp_path)
+                "--n-objects", "2", "--collision-check", "--out", str(out)], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     results = json.loads(out.read_text())["results"]
-    for name in ("map6", "heuristic"):
+    assert results["heuristic+cc"]["planner"].endswith("+ cloud check")
+    for name in ("map6", "heuristic", "map6+cc", "heuristic+cc"):
         r = results[name]
         rounds = r["seeds"][0]["rounds"]
         assert len(rounds) == 2
