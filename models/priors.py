@@ -94,6 +94,10 @@ class OccupancyPrior(TorchDistribution):
             accepted.append(x[keep])
             total += int(keep.sum())
             proposals += chunk
+            # Size the next batch from the acceptance rate so far (20 % spare): one more pass
+            # in most cases, without evaluating the network on many unneeded proposals.
+            rate = max(total / proposals, 1e-4)
+            chunk = int(min(max(256, 1.2 * (n - total) / rate), 64 * n + 256))
         return torch.cat(accepted)[:n].reshape(shape + (3,))
 
 
