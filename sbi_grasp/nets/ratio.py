@@ -606,10 +606,11 @@ class BoundRatios:
         cfg = self.config
         inputs = self._first.prepare(self.planes, h3, None, validate=False)
         n_planes, n = len(cfg.planes), self._n
-        x = F.relu(torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
-                              for p, grid in zip(self._stacked, inputs.grids, strict=True)], 1))
+        # In-place ReLUs: no backward of cat, conv2d or baddbmm needs its own output.
+        x = torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
+                       for p, grid in zip(self._stacked, inputs.grids, strict=True)], 1).relu_()
         for weight, bias in self._convs:
-            x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1, groups=n_planes * n))
+            x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=n_planes * n).relu_()
         N = x.shape[0]
         local = x.reshape(N, n_planes, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
         s = (2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0)
@@ -617,7 +618,7 @@ class BoundRatios:
         z = torch.baddbmm(self._b1, local, self._w1_local)
         z = z + shared.reshape(N, n, -1).transpose(0, 1)
         for weight, bias in self._layers:
-            z = torch.baddbmm(bias, F.relu(z), weight)
+            z = torch.baddbmm(bias, z.relu_(), weight)
         return z.squeeze(-1).reshape(n, *inputs.shape)
 
     def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
