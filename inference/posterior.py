@@ -111,15 +111,18 @@ class GraspPosterior:
         return [self._bound_ratio(b) for b in self._bound]
 
     @staticmethod
-    def _bound_ratio(bound: BoundRatios):
+    def _bound_ratio(bound: BoundRatios, validate: bool = False):
+        # Inside the model h is made of the sites' own values (x in its support, q on the
+        # sphere): the per-call input checks are skipped there, and kept for callers.
         def log_ratio(h: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
             flat = h.reshape(-1, h.shape[-1])
-            return bound(flat, s.reshape(-1).expand(len(flat))).reshape(h.shape[:-1])
+            out = bound(flat, s.reshape(-1).expand(len(flat)), validate=validate)
+            return out.reshape(h.shape[:-1])
         return log_ratio
 
     def log_ratio(self, h: torch.Tensor) -> torch.Tensor:
         """``Σ_k log r̂_k(S=1 | h, P)`` of the rounds used, ``h (*, 7|5)`` → ``(*)``."""
-        return sum(fn(h, self.S) for fn in self._ratio_fns())
+        return sum(self._bound_ratio(b, validate=True)(h, self.S) for b in self._bound)
 
     def conditioned_model(self):
         """The model conditioned on S=1 with the learned likelihood: ``fn()`` for Pyro."""
