@@ -37,6 +37,7 @@ from sbi_grasp.geometry import TABLE_HEIGHT, quat_to_matrix, random_quat  # noqa
 from sbi_grasp.nets.checkpoint import save_checkpoint  # noqa: E402
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig  # noqa: E402
 from sbi_grasp.nets.ratio import (  # noqa: E402
+    BoundRatios,
     RatioConfig,
     RatioEnsemble,
     RatioEnsembleConfig,
@@ -129,6 +130,26 @@ def section_speed(args, rows: list[tuple[str, str]]) -> None:
         t = median_time(grad_step, args.repeats)
         rows.append((f"{dof}-DoF ensemble of 5, 1800 grasps, forward + d/dh",
                      f"{1e3 * t:.0f} ms = {1800 / t:,.0f} grasps/s"))
+        # Two rounds' ensembles as a planner evaluates them: 20 candidates per MAP step.
+        ens2 = RatioEnsemble.from_config(RatioEnsembleConfig(cfg, 5), seed=10).eval()
+        ens2.requires_grad_(False)
+        bound = BoundRatios([ens, ens2], planes)
+        h20 = h[:20]
+
+        def separate(h=h20, ens=ens, ens2=ens2):
+            hh = h.clone().requires_grad_()
+            out = ens(planes, hh, validate=False) + ens2(planes, hh, validate=False)
+            return torch.autograd.grad(out.sum(), hh)
+
+        def bound_step(h=h20, bound=bound):
+            hh = h.clone().requires_grad_()
+            return torch.autograd.grad(bound(hh, validate=False).sum(), hh)
+
+        t_sep = median_time(separate, 10 * args.repeats)
+        t_bound = median_time(bound_step, 10 * args.repeats)
+        rows.append((f"{dof}-DoF 2 rounds x 5 members, 20 grasps, forward + d/dh (a MAP step)",
+                     f"ensembles {1e3 * t_sep:.1f} ms, BoundRatios {1e3 * t_bound:.1f} ms "
+                     f"({t_sep / t_bound:.1f}x)"))
     x = torch.tensor(rng.uniform(0.02, 0.28, (1800, 3)), dtype=torch.float32)
 
     def prior_step():
