@@ -236,51 +236,81 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
 @click.option("--collision-check", is_flag=True,
               help="also run every planner with its candidates checked against the observed "
                    "cloud and the table (predicted-free first), and report both")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="processes running (planner, seed) pairs side by side; results are the "
+                   "same as with one")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="write every round's record to this JSON file")
+              help="write every round's record to this JSON file (rewritten as planners finish)")
 def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placement_attempts,
-             model_dir, model_dir_4dof, require_reachability, collision_check, out) -> None:
+             model_dir, model_dir_4dof, require_reachability, collision_check, workers,
+             out) -> None:
     """Clutter removal in the packed scenario (Table I): GSR, DR and planning time."""
     import json
 
     import numpy as np
 
-    from sbi_grasp.evaluation import ClutterConfig, clutter_removal
+    from sbi_grasp.evaluation import ClutterConfig
 
     config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects,
                            max_consecutive_failures=max_failures,
                            placement_attempts=placement_attempts)
-    results = {}
+    variants = []  # (key, planner name, collision check, reachability)
     for name in planners:
-        checks = [False, True] if collision_check else [False]
-        variants = []
-        for checked in checks:
+        for checked in ([False, True] if collision_check else [False]):
             key = f"{name}+cc" if checked else name
-            variants.append((key, _make_planner(name, model_dir, model_dir_4dof, checked)))
+            variants.append((key, name, checked, False))
             if require_reachability:
-                from sbi_grasp.reach import ReachablePlanner, panda_arm
+                variants.append((f"{key}+reach", name, checked, True))
+    tasks = [(*v, s, config, model_dir, model_dir_4dof) for v in variants for s in range(seeds)]
+    results: dict = {}
+    done: dict[str, list] = {v[0]: [] for v in variants}
 
-                inner = _make_planner(name, model_dir, model_dir_4dof, checked)
-                variants.append((f"{key}+reach", ReachablePlanner(inner, panda_arm(),
-                                                                  max_candidates=3)))
-        for key, planner in variants:
-            per_seed = [clutter_removal(planner, config, seed=s) for s in range(seeds)]
-            gsr = np.array([r.gsr for r in per_seed]) * 100
-            dr = np.array([r.dr for r in per_seed]) * 100
-            t = np.array([r.plan_seconds_median for r in per_seed])
-            results[key] = {"planner": planner.name, "gsr_mean": gsr.mean(),
-                            "gsr_std": gsr.std(), "dr_mean": dr.mean(), "dr_std": dr.std(),
-                            "plan_seconds_median": float(np.median(t)),
-                            "seeds": [r.to_dict() for r in per_seed]}
-            history = getattr(planner, "history", None)
-            if history is not None:
-                first = [h["first_choice_reachable"] for h in history
-                         if h.get("first_choice_reachable") is not None]
-                results[key]["first_choice_reachable"] = (sum(first) / len(first)
-                                                          if first else float("nan"))
-                planner.close()
+    def finish(key: str) -> None:
+        runs = sorted(done[key], key=lambda r: r["seed"])
+        gsr = np.array([r["result"]["gsr"] for r in runs]) * 100
+        dr = np.array([r["result"]["dr"] for r in runs]) * 100
+        t = np.array([r["result"]["plan_seconds_median"] for r in runs])
+        results[key] = {"planner": runs[0]["planner"], "gsr_mean": gsr.mean(),
+                        "gsr_std": gsr.std(), "dr_mean": dr.mean(), "dr_std": dr.std(),
+                        "plan_seconds_median": float(np.median(t)),
+                        "seeds": [r["result"] for r in runs]}
+        first = [f for r in runs for f in (r["first_choice_reachable"] or [])]
+        if runs[0]["first_choice_reachable"] is not None:
+            results[key]["first_choice_reachable"] = (sum(first) / len(first) if first
+                                                      else float("nan"))
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            tmp = out.with_name(out.name + ".tmp")
+            tmp.write_text(json.dumps({"config": config.__dict__, "results": results},
+                                      indent=2, default=float))
+            tmp.replace(out)
+
+    def collect(record: dict) -> None:
+        done[record["key"]].append(record)
+        if len(done[record["key"]]) == seeds:
+            finish(record["key"])
+
+    if workers == 1:
+        for task in tasks:
+            collect(_evaluate_seed(task, progress=True))
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        import torch
+        from tqdm.auto import tqdm
+
+        with concurrent.futures.ProcessPoolExecutor(
+                max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=torch.set_num_threads,
+                initargs=(torch.get_num_threads(),)) as pool:
+            futures = [pool.submit(_evaluate_seed, task) for task in tasks]
+            for fut in tqdm(concurrent.futures.as_completed(futures), total=len(futures),
+                            desc="evaluate", unit="seed"):
+                collect(fut.result())
     click.echo(f"{'planner':<34} {'GSR %':>14} {'DR %':>14} {'plan s':>8}")
-    for r in results.values():
+    for key in done:
+        r = results[key]
         reach = (f"  first choice reachable {100 * r['first_choice_reachable']:.0f} %"
                  if "first_choice_reachable" in r else "")
         click.echo(f"{r['planner']:<34} {r['gsr_mean']:6.1f} ± {r['gsr_std']:4.1f}  "
@@ -289,12 +319,29 @@ def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placemen
     click.echo(f"({rounds} rounds × {seeds} seeds, {n_objects} objects requested, "
                f"placement budget {placement_attempts}, {max_failures} consecutive failures "
                "end a round)")
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = out.with_name(out.name + ".tmp")
-        tmp.write_text(json.dumps({"config": config.__dict__, "results": results}, indent=2,
-                                  default=float))
-        tmp.replace(out)
+
+
+def _evaluate_seed(task: tuple, progress: bool = False) -> dict:
+    """One (planner variant, seed) of ``evaluate``; runs in a worker process when asked."""
+    from sbi_grasp.evaluation import clutter_removal
+
+    key, name, checked, reach, seed, config, model_dir, model_dir_4dof = task
+    planner = _make_planner(name, model_dir, model_dir_4dof, checked)
+    if reach:
+        from sbi_grasp.reach import ReachablePlanner, panda_arm
+
+        planner = ReachablePlanner(planner, panda_arm(), max_candidates=3)
+    result = clutter_removal(planner, config, seed=seed, progress=progress)
+    first = None
+    history = getattr(planner, "history", None)
+    if history is not None:
+        first = [h["first_choice_reachable"] for h in history
+                 if h.get("first_choice_reachable") is not None]
+    close = getattr(planner, "close", None)
+    if close is not None:
+        close()
+    return {"key": key, "seed": seed, "planner": planner.name, "result": result.to_dict(),
+            "first_choice_reachable": first}
 
 
 @main.command()

@@ -64,3 +64,23 @@ def test_plan_a_point_cloud(tmp_path):
     np.save(bad, np.zeros((0, 3)))
     res = _run(["plan", str(bad)], cwd=tmp_path)
     assert res.returncode != 0 and "no points" in res.stderr
+
+
+@pytest.mark.slow
+def test_evaluation_workers_give_the_same_results(tmp_path):
+    records = {}
+    for workers in (1, 2):
+        out = tmp_path / f"eval-{workers}.json"
+        res = _run(["evaluate", "--planner", "heuristic", "--collision-check", "--rounds", "2",
+                    "--seeds", "2", "--n-objects", "3", "--workers", str(workers), "--out",
+                    str(out)], cwd=tmp_path)
+        assert res.returncode == 0, res.stderr[-2000:]
+        results = json.loads(out.read_text())["results"]
+        assert set(results) == {"heuristic", "heuristic+cc"}
+        # Timings differ between runs; everything the simulator decided must not.
+        records[workers] = {k: [[{f: r[f] for f in ("placed", "attempts", "successes",
+                                                    "removed", "stop", "reasons")}
+                                 for r in seed["rounds"]] for seed in v["seeds"]]
+                            for k, v in results.items()}
+        assert all(len(v) == 2 for v in records[workers].values())
+    assert records[1] == records[2]
