@@ -33,6 +33,12 @@ __all__ = ["OccupancyPrior", "uniform_position", "uniform_orientation", "top_dow
            "TopDownApproach", "top_down_approach", "UniformSphere", "VonMisesFisher"]
 
 
+#: Uniform proposals allowed however few samples are asked for (a scene whose objects fill
+#: 1e-5 of the workspace still yields a sample), and the largest batch evaluated at once.
+_MIN_PROPOSAL_BUDGET = 4_000_000
+_MAX_CHUNK = 1 << 18
+
+
 class OccupancyPrior(TorchDistribution):
     """p(x | o=1, P) ∝ σ(f(x, P)) · U(x; workspace), eq. 4.
 
@@ -45,7 +51,8 @@ class OccupancyPrior(TorchDistribution):
         logit_fn: occupancy logits of query points, ``(N, 3) → (N,)``, differentiable.
         workspace: the uniform base measure's support.
         batch_shape: batch shape of the distribution (for vectorised chains).
-        max_proposals: rejection-sampling budget per requested sample.
+        max_proposals: rejection-sampling budget per requested sample (at least 4 million
+            proposals in all).
     """
 
     arg_constraints = {}
@@ -83,8 +90,9 @@ class OccupancyPrior(TorchDistribution):
         total = 0
         proposals = 0
         chunk = max(256, 32 * n)
+        budget = max(self.max_proposals * n, _MIN_PROPOSAL_BUDGET)
         while total < n:
-            if proposals > self.max_proposals * n:
+            if proposals > budget:
                 raise RuntimeError(
                     f"occupancy prior: {total} of {n} samples accepted after {proposals} "
                     "uniform proposals; the occupancy network sees almost nothing occupied "
@@ -96,8 +104,12 @@ class OccupancyPrior(TorchDistribution):
             proposals += chunk
             # Size the next batch from the acceptance rate so far (20 % spare): one more pass
             # in most cases, without evaluating the network on many unneeded proposals.
-            rate = max(total / proposals, 1e-4)
-            chunk = int(min(max(256, 1.2 * (n - total) / rate), 64 * n + 256))
+            # Nothing accepted yet (a nearly empty scene): grow the batch geometrically.
+            if total == 0:
+                chunk = min(4 * chunk, _MAX_CHUNK)
+            else:
+                rate = total / proposals
+                chunk = int(min(max(256, 1.2 * (n - total) / rate), _MAX_CHUNK))
         return torch.cat(accepted)[:n].reshape(shape + (3,))
 
 

@@ -99,3 +99,24 @@ def test_position_prior_swap(tmp_path, occupancy):
     x = GraspPosterior(POINTS, occupancy, model=fork).sample_prior(4000, seed=0)["x"]
     # U(0, 0.3)³: mean 0.15, sd 0.087 → 5 standard errors ≈ 0.007 per axis.
     assert torch.all((x.mean(0) - 0.15).abs() < 0.007)
+
+
+def test_occupancy_prior_samples_a_nearly_empty_scene():
+    from models.priors import OccupancyPrior
+
+    # Occupied only in a 1 cm cube: acceptance (0.01 / 0.3)^3 ≈ 3.7e-5 per uniform proposal.
+    lo, hi = torch.tensor([0.1, 0.2, 0.05]), torch.tensor([0.11, 0.21, 0.06])
+
+    def logits(x):
+        inside = ((x >= lo) & (x <= hi)).all(-1)
+        return torch.where(inside, torch.tensor(20.0), torch.tensor(-40.0))
+
+    prior = OccupancyPrior(logits)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        for n in (1, 5):
+            x = prior.sample((n,))
+            assert x.shape == (n, 3) and ((x >= lo) & (x <= hi)).all()
+        # Nothing occupied at all: a clear error once the budget is spent, not a hang.
+        with pytest.raises(RuntimeError, match="almost nothing occupied"):
+            OccupancyPrior(lambda x: torch.full(x.shape[:-1], -40.0)).sample((1,))
