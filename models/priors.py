@@ -37,6 +37,9 @@ __all__ = ["OccupancyPrior", "uniform_position", "uniform_orientation", "top_dow
 #: 1e-5 of the workspace still yields a sample), and the largest batch evaluated at once.
 _MIN_PROPOSAL_BUDGET = 4_000_000
 _MAX_CHUNK = 1 << 18
+#: Proposals per network call: the decoder's activations then stay in cache (measured 1.7x
+#: faster per point than 57,600 at once on one core).
+_EVAL_CHUNK = 8192
 
 
 class OccupancyPrior(TorchDistribution):
@@ -98,7 +101,9 @@ class OccupancyPrior(TorchDistribution):
                     "uniform proposals; the occupancy network sees almost nothing occupied "
                     "(is the point cloud empty or the network untrained?)")
             x = torch.rand(chunk, 3) * size
-            keep = torch.rand(chunk) < torch.sigmoid(self.logit_fn(x))
+            logits = torch.cat([self.logit_fn(x[i:i + _EVAL_CHUNK])
+                                for i in range(0, chunk, _EVAL_CHUNK)])
+            keep = torch.rand(chunk) < torch.sigmoid(logits)
             accepted.append(x[keep])
             total += int(keep.sum())
             proposals += chunk
