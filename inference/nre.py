@@ -27,7 +27,6 @@ exists to measure that choice (``benchmarks/bench_nets.py``).
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from typing import Any
@@ -38,6 +37,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from inference.early_stopping import EarlyStopping
 from inference.occupancy import split_scenes
 from sbi_grasp.nets.convonet import ConvOccupancyNet, Planes, check_points
 from sbi_grasp.nets.ratio import (
@@ -242,7 +242,7 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
 
     history: dict[str, Any] = {"train_loss": [], "val_loss": [], "val_accuracy": [],
                                "train_scenes": train_idx.tolist(), "val_scenes": val_idx.tolist()}
-    best, best_state, bad_epochs, stopped = math.inf, None, 0, False
+    stopper = EarlyStopping([estimator, occupancy_net] if finetune else [estimator], patience)
     pairs, train_seconds = 0, 0.0
     t0 = time.perf_counter()
     bar = tqdm(total=epochs * steps, desc="ratio", unit="step", disable=not progress)
@@ -276,33 +276,18 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
                 history["val_accuracy"].append(acc)
                 bar.set_postfix(epoch=epoch + 1, train=f"{total / n:.4f}", val=f"{vl:.4f}",
                                 acc=f"{acc:.3f}")
-                if vl < best:
-                    best, bad_epochs = vl, 0
-                    best_state = copy.deepcopy(estimator.state_dict())
-                    if finetune:
-                        best_state = (best_state, copy.deepcopy(occupancy_net.state_dict()))
-                    history["best_epoch"] = epoch
-                else:
-                    bad_epochs += 1
-                    if bad_epochs >= patience:
-                        stopped = True
-                        break
+                if stopper.update(epoch, vl):
+                    break
             else:
                 bar.set_postfix(epoch=epoch + 1, train=f"{total / n:.4f}")
     finally:
         bar.close()
-    if best_state is not None:
-        if finetune:
-            estimator.load_state_dict(best_state[0])
-            occupancy_net.load_state_dict(best_state[1])
-        else:
-            estimator.load_state_dict(best_state)
-    else:
-        history["best_epoch"] = len(history["train_loss"]) - 1
+    restored = stopper.restore()
+    history["best_epoch"] = stopper.best_epoch if restored else len(history["train_loss"]) - 1
     estimator.eval()
     occupancy_net.eval()
-    history.update(best_val_loss=best if best_state is not None else None,
-                   epochs_run=len(history["train_loss"]), stopped_early=stopped,
+    history.update(best_val_loss=stopper.best if restored else None,
+                   epochs_run=len(history["train_loss"]), stopped_early=stopper.stopped,
                    pairs_per_second=pairs / max(train_seconds, 1e-9),
                    seconds=time.perf_counter() - t0)
     return history

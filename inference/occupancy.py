@@ -15,7 +15,6 @@ averaged over scenes (ConvONet's and GIGA's metric).
 
 from __future__ import annotations
 
-import copy
 import math
 import time
 from typing import Any
@@ -26,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor
 from tqdm.auto import tqdm
 
+from inference.early_stopping import EarlyStopping
 from sbi_grasp.nets.convonet import ConvOccupancyNet, check_points, check_queries
 
 __all__ = ["train_occupancy", "occupancy_iou", "split_scenes"]
@@ -151,7 +151,7 @@ def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor,
     steps = math.ceil(len(train_idx) / batch_size)
     history: dict[str, Any] = {"train_loss": [], "val_loss": [], "val_iou": [],
                                "train_scenes": train_idx.tolist(), "val_scenes": val_idx.tolist()}
-    best, best_state, bad_epochs, stopped = math.inf, None, 0, False
+    stopper = EarlyStopping([net], patience)
     t0 = time.perf_counter()
     bar = tqdm(total=epochs * steps, desc="occupancy", unit="step", disable=not progress)
     try:
@@ -183,24 +183,15 @@ def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor,
                 history["val_iou"].append(float(ious.mean()))
                 bar.set_postfix(epoch=epoch + 1, train=f"{total / n:.4f}", val=f"{vl:.4f}",
                                 iou=f"{ious.mean():.3f}")
-                if vl < best:
-                    best, bad_epochs = vl, 0
-                    best_state = copy.deepcopy(net.state_dict())
-                    history["best_epoch"] = epoch
-                else:
-                    bad_epochs += 1
-                    if bad_epochs >= patience:
-                        stopped = True
-                        break
+                if stopper.update(epoch, vl):
+                    break
             else:
                 bar.set_postfix(epoch=epoch + 1, train=f"{total / n:.4f}")
     finally:
         bar.close()
-    if best_state is not None:
-        net.load_state_dict(best_state)
-    else:
-        history["best_epoch"] = len(history["train_loss"]) - 1
+    restored = stopper.restore()
+    history["best_epoch"] = stopper.best_epoch if restored else len(history["train_loss"]) - 1
     net.eval()
-    history.update(epochs_run=len(history["train_loss"]), stopped_early=stopped,
+    history.update(epochs_run=len(history["train_loss"]), stopped_early=stopper.stopped,
                    seconds=time.perf_counter() - t0)
     return history

@@ -421,6 +421,21 @@ def _flat_outcomes(S: Tensor, shape: tuple[int, ...], device: torch.device) -> T
     return torch.broadcast_to(S.to(device), shape).reshape(-1)
 
 
+def _grouped_convs(members: Sequence[RatioEstimator], n_planes: int) -> list[tuple[Tensor, Tensor]]:
+    """The members' two 3x3 convolutions as grouped ones, a group per (plane, member).
+
+    Returns ``[(weight, bias)]`` per layer, channels in (plane, member, channel) order.
+    """
+    out = []
+    for layer in (1, 3):
+        convs = [m.local[layer] for m in members]
+        weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
+                            for j in range(n_planes) for c in convs], 0)
+        bias = torch.cat([c.bias.chunk(n_planes, 0)[j] for j in range(n_planes) for c in convs], 0)
+        out.append((weight, bias))
+    return out
+
+
 class RatioEnsemble(nn.Module):
     """Ensemble ``log r̂ = logsumexp_i(log r_i) - log n`` (eq. 11) of estimators with one config.
 
@@ -502,12 +517,7 @@ class RatioEnsemble(nn.Module):
         # with a group per (plane, member): channel order (plane, member, channel) throughout.
         x = F.relu(torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
                               for p, grid in zip(stacked, inputs.grids, strict=True)], 1))
-        for layer in (1, 3):
-            convs = [m.local[layer] for m in self.members]
-            weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
-                                for j in range(n_planes) for c in convs], 0)
-            bias = torch.cat([c.bias.chunk(n_planes, 0)[j]
-                              for j in range(n_planes) for c in convs], 0)
+        for weight, bias in _grouped_convs(list(self.members), n_planes):
             x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1,
                                 groups=n_planes * n_members))
         N = x.shape[0]
@@ -563,15 +573,7 @@ class BoundRatios:
         with torch.no_grad():
             projected = [m.project_planes(planes) for m in members]
             self._stacked = [torch.cat([p[j] for p in projected], 1) for j in range(n_planes)]
-            # Grouped convolutions, a group per (plane, member): channel order (plane, member).
-            self._convs = []
-            for layer in (1, 3):
-                convs = [m.local[layer] for m in members]
-                weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
-                                    for j in range(n_planes) for c in convs], 0)
-                bias = torch.cat([c.bias.chunk(n_planes, 0)[j]
-                                  for j in range(n_planes) for c in convs], 0)
-                self._convs.append((weight.contiguous(), bias.contiguous()))
+            self._convs = _grouped_convs(members, n_planes)
             linears = [[layer for layer in m.head_mlp if isinstance(layer, nn.Linear)]
                        for m in members]
             k3 = cfg.conv_channels[2]

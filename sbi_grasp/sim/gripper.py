@@ -338,11 +338,11 @@ class GraspSimulator:
         gear = p.createConstraint(self.body, self._fingers[0], self.body, self._fingers[1],
                                   p.JOINT_GEAR, [0, 1, 0], [0, 0, 0], [0, 0, 0])
         p.changeConstraint(gear, gearRatio=-1, erp=0.1, maxForce=50)
-        self._park()
-        # Bounding box of the open hand in the TCP frame, read at the park pose (identity rotation).
-        lo, hi = self._hand_aabb()
+        # Bounding box of the open hand in the TCP frame (parks the hand).
+        boxes = self.link_boxes()
+        lo, hi = boxes[:, 0].min(0), boxes[:, 1].max(0)
         self._local_corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij")
-                                       ).reshape(3, -1).T - self._T_park_tcp[:3, 3]
+                                       ).reshape(3, -1).T
 
     def link_boxes(self) -> np.ndarray:
         """``(K, 2, 3)`` axis-aligned boxes (min, max) around each link of the open hand, in the
@@ -352,11 +352,6 @@ class GraspSimulator:
         links = [-1, *range(self._p.getNumJoints(self.body))]
         boxes = np.array([self._p.getAABB(self.body, j) for j in links])
         return boxes - self._T_park_tcp[:3, 3]
-
-    def _hand_aabb(self) -> tuple[np.ndarray, np.ndarray]:
-        links = [-1, *range(self._p.getNumJoints(self.body))]
-        boxes = np.array([self._p.getAABB(self.body, j) for j in links])
-        return boxes[:, 0].min(0), boxes[:, 1].max(0)
 
     def _com_pose(self, T_ws_tcp: np.ndarray) -> tuple[list[float], list[float]]:
         T = T_ws_tcp @ self._T_tcp_com
