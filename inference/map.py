@@ -57,13 +57,10 @@ def _bounds(spec: SiteSpec) -> tuple[Tensor | float | None, Tensor | float | Non
     return None, None
 
 
-def _project_(p: Tensor, bounds) -> None:
-    lower, upper = bounds
-    with torch.no_grad():
-        if lower is not None:
-            p.copy_(torch.maximum(p, torch.as_tensor(lower, dtype=p.dtype, device=p.device)))
-        if upper is not None:
-            p.copy_(torch.minimum(p, torch.as_tensor(upper, dtype=p.dtype, device=p.device)))
+def _project_(p: Tensor, bounds: tuple[Tensor | None, Tensor | None]) -> None:
+    if bounds[0] is not None or bounds[1] is not None:
+        with torch.no_grad():
+            p.clamp_(*bounds)
 
 
 def _nan_to_neginf(x: Tensor) -> Tensor:
@@ -191,7 +188,10 @@ def map_estimate(
         else:
             params[name] = torch.nn.Parameter(start[name].clone())
             if spec.kind == "constrained":
-                bounds[name] = _bounds(spec)
+                bounds[name] = tuple(
+                    None if b is None else torch.as_tensor(b, dtype=start[name].dtype,
+                                                           device=start[name].device)
+                    for b in _bounds(spec))
     if num_steps > 0:
         optim = geoopt.optim.RiemannianAdam(
             [{"params": [p], "lr": lrs[name]} for name, p in params.items()])

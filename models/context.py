@@ -49,10 +49,14 @@ class GraspContext:
     extra: dict = field(default_factory=dict)
 
     def occupancy_logits(self, x: torch.Tensor) -> torch.Tensor:
-        """Occupancy logits of points ``x: (N, 3)`` → ``(N,)`` on the encoded scene."""
+        """Occupancy logits of points ``x: (N, 3)`` → ``(N,)`` on the encoded scene.
+
+        The points come from a position site (the prior's own proposals, or values in its
+        support), so they are not checked call by call: this runs in every MAP step and leapfrog.
+        """
         if self.occupancy is None or self.planes is None:
             raise ValueError("this context has no occupancy network or encoded point cloud")
-        return self.occupancy.logits(self.planes, x[None])[0]
+        return self.occupancy.logits(self.planes, x[None], validate=False)[0]
 
 
 class SimulatedGrasp(TorchDistribution):

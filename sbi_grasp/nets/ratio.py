@@ -49,7 +49,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from sbi_grasp.geometry import quat_to_matrix, yaw_to_matrix
 from sbi_grasp.nets.convonet import (
     PLANE_AXES,
     POINT_MARGIN,
@@ -57,7 +56,6 @@ from sbi_grasp.nets.convonet import (
     Planes,
     _to_scene_batch,
     normalize_coordinates,
-    plane_coordinates,
 )
 
 __all__ = [
@@ -96,7 +94,7 @@ class RatioConfig:
     dof: int = 6
     crop_size: float = 0.1
     crop_resolution: int = 8
-    conv_channels: tuple[int, int, int] = (8, 16, 16)
+    conv_channels: tuple[int, int, int] = (4, 8, 8)
     hidden: tuple[int, ...] = (128, 128)
     planes: tuple[str, ...] | None = None
     rotate_crop: bool = True
@@ -229,26 +227,136 @@ class GraspInputs(NamedTuple):
     members of an ensemble).
 
     Attributes:
-        grids: per used plane, the sampling grid of the windows, ``(Bp, L * r, r, 2)``.
+        grids: the windows' sampling grids of all used planes, plane-major:
+            ``(n_planes * Bp, L * r, r, 2)`` (index ``p * Bp + b``: plane ``p``, scene ``b``).
         psi: ``(Bp * L, c)``, ψ(P, x).
         grasp: ``(Bp * L, 3 + 9)`` or ``(Bp * L, 3 + 2)``, the encoded grasp.
         shape: the leading shape of the requested output.
     """
 
-    grids: tuple[Tensor, ...]
+    grids: Tensor
     psi: Tensor
     grasp: Tensor
     shape: tuple[int, ...]
 
 
-def _sample_windows(plane: Tensor, grid: Tensor, r: int) -> Tensor:
-    """Windows of ``plane: (Bp, C, R, R)`` on ``grid: (Bp, L * r, r, 2)``.
+def _stack_planes(planes: Planes, names: Sequence[str], dtype: torch.dtype) -> Tensor:
+    """The planes ``names`` of ``Bp`` scenes, plane-major on the batch dimension:
+    ``(n_planes * Bp, c, R, R)``, so one ``grid_sample`` call serves every plane."""
+    return torch.cat([planes.get(n).to(dtype) for n in names], 0)
 
-    Returns ``(Bp * L, C, r, r)``.
+
+def _sample_windows(stacked: Tensor, grids: Tensor, n_planes: int, r: int) -> Tensor:
+    """Windows of stacked planes ``(n_planes * Bp, C, R, R)`` on ``grids`` (``GraspInputs``).
+
+    Returns ``(Bp * L, n_planes * C, r, r)``, channels in (plane, channel) order.
     """
-    Bp, C = plane.shape[:2]
-    w = F.grid_sample(plane, grid, mode="bilinear", padding_mode="border", align_corners=False)
-    return w.reshape(Bp, C, -1, r, r).transpose(1, 2).reshape(-1, C, r, r)
+    w = F.grid_sample(stacked, grids, mode="bilinear", padding_mode="border", align_corners=False)
+    PB, C = w.shape[:2]
+    w = w.reshape(n_planes, PB // n_planes, C, -1, r, r)  # (P, Bp, C, L, r, r)
+    N = w.shape[1] * w.shape[3]
+    return w.permute(1, 3, 0, 2, 4, 5).reshape(N, n_planes * C, r, r)
+
+
+def _quat_form() -> Tensor:
+    """``(16, 9)``: ``R(q).flatten() = (q ⊗ q).flatten() @ C / |q|²`` for scalar-last ``q``.
+
+    Each entry of the rotation matrix of a unit quaternion is a quadratic form in ``q``; written
+    homogeneously (``1 = x² + y² + z² + w²``) and divided by ``|q|²``, it holds for any ``q ≠ 0``
+    and is exactly invariant to ``q → -q``.
+    """
+    x, y, z, w = range(4)
+    terms = [  # entry → [(a, b, coefficient of q_a q_b)]
+        [(x, x, 1), (y, y, -1), (z, z, -1), (w, w, 1)], [(x, y, 2), (w, z, -2)],
+        [(x, z, 2), (w, y, 2)],
+        [(x, y, 2), (w, z, 2)], [(x, x, -1), (y, y, 1), (z, z, -1), (w, w, 1)],
+        [(y, z, 2), (w, x, -2)],
+        [(x, z, 2), (w, y, -2)], [(y, z, 2), (w, x, 2)],
+        [(x, x, -1), (y, y, -1), (z, z, 1), (w, w, 1)],
+    ]
+    C = torch.zeros(4, 4, 9)
+    for k, entry in enumerate(terms):
+        for a, b, c in entry:
+            if a == b:
+                C[a, a, k] += c
+            else:  # split between q_a q_b and q_b q_a
+                C[a, b, k] += c / 2
+                C[b, a, k] += c / 2
+    return C.reshape(16, 9)
+
+
+_QUAT_FORM = _quat_form()
+#: ``u = (cos θ, sin θ)`` → the xy part of the 4-DoF hand's closing axis ``(sin θ, -cos θ)``.
+_YAW_CLOSING = torch.tensor([[0.0, -1.0], [1.0, 0.0]])
+
+
+def _window_offsets(r: int, dtype: torch.dtype, device: torch.device) -> Tensor:
+    """``(r * r, 2)``: the window's sample positions in its own unit square, row-major, as
+    ``F.affine_grid`` places them with ``align_corners=False`` (pixel centres)."""
+    t = (torch.arange(r, dtype=dtype, device=device) * 2 + 1) / r - 1
+    rows, cols = torch.meshgrid(t, t, indexing="ij")
+    return torch.stack([cols.reshape(-1), rows.reshape(-1)], -1)
+
+
+class _Geometry(NamedTuple):
+    """Where the windows of ``L`` grasps in ``Bp`` scenes lie (see :func:`_grasp_geometry`)."""
+
+    orient: Tensor  # (Bp, L, 9) rotation matrices flattened, or (Bp, L, 2) unit yaw vectors
+    closing: Tensor  # (Bp, L, 2): the hand's closing axis projected onto xy
+    centre: Tensor  # (n_planes, Bp, L, 2): window centres in grid units [-1, 1]
+    grids: Tensor  # (n_planes * Bp, L * r, r, 2): as GraspInputs.grids
+
+
+def _grasp_geometry(cfg: RatioConfig, h3: Tensor) -> _Geometry:
+    """Orientation encoding and window grids of grasps ``h3: (Bp, L, G)`` (differentiable)."""
+    Bp, L, _ = h3.shape
+    x, o = h3[..., :3], h3[..., 3:]
+    n_planes, r = len(cfg.planes), cfg.crop_resolution
+    if cfg.dof == 6:
+        orient = (o.unsqueeze(-1) * o.unsqueeze(-2)).flatten(-2) @ _QUAT_FORM.to(o)
+        orient = orient / (o * o).sum(-1, keepdim=True)  # R(q / |q|) flattened
+        closing = orient[..., [1, 4]]  # (x, y) of the hand's y axis
+    else:
+        orient = o / o.norm(dim=-1, keepdim=True)
+        closing = orient @ _YAW_CLOSING.to(o)
+    uvw = normalize_coordinates(x, cfg.workspace_size, cfg.padding)
+    centre = 2.0 * uvw[..., _plane_columns(cfg.planes)] - 1.0  # (Bp, L, n_planes * 2)
+    centre = centre.reshape(Bp, L, n_planes, 2).permute(2, 0, 1, 3)
+    offsets = _window_offsets(r, x.dtype, x.device) * _half_width(cfg)  # (r * r, 2)
+    shifts = [offsets @ _xy_turn(closing).transpose(-1, -2)
+              if name == "xy" and cfg.rotate_crop else offsets.expand(Bp, L, r * r, 2)
+              for name in cfg.planes]
+    grids = (centre.unsqueeze(-2) + torch.stack(shifts)).reshape(n_planes * Bp, L * r, r, 2)
+    return _Geometry(orient, closing, centre, grids)
+
+
+def _plane_columns(planes: Sequence[str]) -> list[int]:
+    """Columns of the plane coordinates ``u`` read by each plane, in order."""
+    return [axis for name in planes for axis in PLANE_AXES[name]]
+
+
+def _half_width(cfg: RatioConfig) -> float:
+    """Half the window side in grid units ([-1, 1] spans the padded workspace)."""
+    return cfg.crop_size / (cfg.workspace_size * (1.0 + cfg.padding))
+
+
+def _xy_turn(closing: Tensor) -> Tensor:
+    """``(*, 2, 2)`` rotation whose second column is ``closing`` (the closing axis projected onto
+    xy) normalised; the identity where that projection is degenerate."""
+    n = closing.norm(dim=-1, keepdim=True)
+    d = closing / n.clamp_min(_DEGENERATE)
+    turn = torch.stack([d[..., 1], d[..., 0], -d[..., 0], d[..., 1]], -1)
+    eye = torch.eye(2, dtype=d.dtype, device=d.device).reshape(4)
+    return torch.where(n > _DEGENERATE, turn, eye).unflatten(-1, (2, 2))
+
+
+def _psi(raw: Tensor, centre: Tensor) -> Tensor:
+    """ψ: the sum over planes of ``raw: (n_planes * Bp, c, R, R)`` sampled at the window
+    centres ``(n_planes, Bp, L, 2)`` → ``(Bp * L, c)``."""
+    P, Bp, L, _ = centre.shape
+    point = F.grid_sample(raw, centre.reshape(P * Bp, L, 1, 2), mode="bilinear",
+                          padding_mode="border", align_corners=False)
+    return point.reshape(P, Bp, -1, L).sum(0).transpose(1, 2).reshape(Bp * L, -1)
 
 
 class RatioEstimator(nn.Module):
@@ -308,7 +416,7 @@ class RatioEstimator(nn.Module):
                                  f"got {tuple(p.shape)}")
 
     def prepare(self, planes: Planes, h: Tensor, occupancy_features: Tensor | None = None, *,
-                validate: bool = True) -> GraspInputs:
+                validate: bool = True, stacked: Tensor | None = None) -> GraspInputs:
         """Window grids, ψ and grasp encoding of ``h`` (no parameters involved).
 
         Args:
@@ -317,71 +425,40 @@ class RatioEstimator(nn.Module):
             occupancy_features: optional precomputed ψ(P, x) of shape ``(*h.shape[:-1], c)``,
                 the sum over ``config.planes`` of the planes' samples at ``x``.
             validate: check the planes and grasps (``ValueError`` naming the problem).
+            stacked: the used planes as :func:`_stack_planes` stacks them, when the caller
+                holds them already (computed from ``planes`` otherwise).
         """
         cfg = self.config
         if validate:
             self._check_planes(planes)
             check_grasps(h, cfg.dof, cfg.workspace_size)
         h3, lead = _to_scene_batch(h.to(self._dtype), planes.batch_size, "grasps")
-        Bp, L, _ = h3.shape
-        x = h3[..., :3]
-        if cfg.dof == 6:
-            q = h3[..., 3:]
-            rot = quat_to_matrix(q / q.norm(dim=-1, keepdim=True))  # (Bp, L, 3, 3)
-            orient = rot.flatten(-2)
+        geo = _grasp_geometry(cfg, h3)
+        if occupancy_features is None:
+            if stacked is None:
+                stacked = _stack_planes(planes, cfg.planes, self._dtype)
+            psi = _psi(stacked, geo.centre)
         else:
-            u = h3[..., 3:]
-            u = u / u.norm(dim=-1, keepdim=True)
-            rot = yaw_to_matrix(u)
-            orient = u
-        uvw = normalize_coordinates(x, cfg.workspace_size, cfg.padding)
-        half = cfg.crop_size / (cfg.workspace_size * (1.0 + cfg.padding))
-        eye = torch.eye(2, dtype=x.dtype, device=x.device).expand(Bp, L, 2, 2)
-        grids, psi = [], 0
-        r = cfg.crop_resolution
-        for name in cfg.planes:
-            centre = 2.0 * plane_coordinates(uvw, name) - 1.0  # (Bp, L, 2)
-            turn = self._xy_turn(rot, eye) if (name == "xy" and cfg.rotate_crop) else eye
-            theta = torch.cat([half * turn, centre.unsqueeze(-1)], -1)  # (Bp, L, 2, 3)
-            grid = F.affine_grid(theta.reshape(Bp * L, 2, 3), [Bp * L, 1, r, r],
-                                 align_corners=False)
-            grids.append(grid.reshape(Bp, L * r, r, 2))
-            if occupancy_features is None:
-                point = F.grid_sample(planes.get(name).to(self._dtype), centre.unsqueeze(2),
-                                      mode="bilinear", padding_mode="border",
-                                      align_corners=False)
-                psi = psi + point.squeeze(-1).transpose(1, 2)
-        if occupancy_features is not None:
             if tuple(occupancy_features.shape) != (*lead, cfg.feature_dim):
                 raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
                                  f"; got {tuple(occupancy_features.shape)}")
-            psi = occupancy_features.to(self._dtype)
-        pos = 2.0 * x / cfg.workspace_size - 1.0
-        grasp = torch.cat([pos, orient], -1)
-        return GraspInputs(tuple(grids), psi.reshape(Bp * L, -1), grasp.reshape(Bp * L, -1),
-                           lead)
+            psi = occupancy_features.to(self._dtype).reshape(-1, cfg.feature_dim)
+        pos = 2.0 * h3[..., :3] / cfg.workspace_size - 1.0
+        grasp = torch.cat([pos, geo.orient], -1).flatten(0, 1)
+        return GraspInputs(geo.grids, psi, grasp, lead)
 
-    @staticmethod
-    def _xy_turn(rot: Tensor, eye: Tensor) -> Tensor:
-        """``(*, 2, 2)`` rotation whose second column is the closing axis projected onto xy."""
-        d = rot[..., :2, 1]  # (x, y) of the hand's y axis
-        n = d.norm(dim=-1, keepdim=True)
-        d = d / n.clamp_min(_DEGENERATE)
-        turn = torch.stack([torch.stack([d[..., 1], d[..., 0]], -1),
-                            torch.stack([-d[..., 0], d[..., 1]], -1)], -2)
-        return torch.where((n > _DEGENERATE).unsqueeze(-1), turn, eye)
-
-    def project_planes(self, planes: Planes) -> list[Tensor]:
-        """The first (1x1) convolution on each used plane → ``[(Bp, k1, R, R)]`` per plane."""
-        stacked = torch.cat([planes.get(n).to(self._dtype) for n in self.config.planes], 1)
-        return list(self.project(stacked).chunk(len(self.config.planes), 1))
+    def project_planes(self, planes: Planes) -> Tensor:
+        """The first (1x1) convolution on each used plane, stacked plane-major like
+        :func:`_stack_planes`: ``(n_planes * Bp, k1, R, R)``."""
+        n = len(self.config.planes)
+        stacked = torch.cat([planes.get(p).to(self._dtype) for p in self.config.planes], 1)
+        return torch.cat(self.project(stacked).chunk(n, 1), 0)
 
     def windows(self, planes: Planes, inputs: GraspInputs) -> Tensor:
         """Projected windows of all used planes → ``(Bp * L, n_planes * k1, r, r)``."""
-        r = self.config.crop_resolution
-        return torch.cat([_sample_windows(p, g, r)
-                          for p, g in zip(self.project_planes(planes), inputs.grids,
-                                          strict=True)], 1)
+        cfg = self.config
+        return _sample_windows(self.project_planes(planes), inputs.grids, len(cfg.planes),
+                               cfg.crop_resolution)
 
     def embed(self, windows: Tensor, inputs: GraspInputs) -> Tensor:
         """Features before the outcome enters: ``(Bp * L, F)``."""
@@ -497,26 +574,25 @@ class RatioEnsemble(nn.Module):
                 raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
                                  f"; got {tuple(occupancy_features.shape)}")
             psi3 = occupancy_features.reshape(Bp, L, -1)
-        # Members' projected planes stacked on channels, plane by plane: (Bp, n * k1, R, R).
-        projected = [m.project_planes(planes) for m in self.members]
-        stacked = [torch.cat([p[j] for p in projected], 1) for j in range(len(cfg.planes))]
+        # Members' projected planes on channels, planes stacked: (P * Bp, n * k1, R, R).
+        projected = torch.cat([m.project_planes(planes) for m in self.members], 1)
+        raw = _stack_planes(planes, cfg.planes, first._dtype) if psi3 is None else None
         step = max(1, self.chunk_size // Bp)
-        out = [self._chunk(planes, stacked, h3[:, i:i + step], S3[:, i:i + step],
+        out = [self._chunk(planes, projected, raw, h3[:, i:i + step], S3[:, i:i + step],
                            None if psi3 is None else psi3[:, i:i + step])
                for i in range(0, L, step)]
         return torch.cat(out, -1).reshape(len(self.members), *lead)
 
-    def _chunk(self, planes: Planes, stacked: list[Tensor], h3: Tensor, S3: Tensor,
-               psi3: Tensor | None) -> Tensor:
+    def _chunk(self, planes: Planes, projected: Tensor, raw: Tensor | None, h3: Tensor,
+               S3: Tensor, psi3: Tensor | None) -> Tensor:
         """``log r_i`` of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
         first = self.members[0]
         cfg = first.config
-        inputs = first.prepare(planes, h3, psi3, validate=False)
+        inputs = first.prepare(planes, h3, psi3, validate=False, stacked=raw)
         n_planes, n_members = len(cfg.planes), len(self.members)
-        # One resampling per plane for all members, then one grouped convolution per layer
+        # One resampling for all planes and members, then one grouped convolution per layer
         # with a group per (plane, member): channel order (plane, member, channel) throughout.
-        x = F.relu(torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
-                              for p, grid in zip(stacked, inputs.grids, strict=True)], 1))
+        x = F.relu(_sample_windows(projected, inputs.grids, n_planes, cfg.crop_resolution))
         for weight, bias in _grouped_convs(list(self.members), n_planes):
             x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1,
                                 groups=n_planes * n_members))
@@ -571,8 +647,8 @@ class BoundRatios:
         self._first = first
         n_planes, n = len(cfg.planes), len(members)
         with torch.no_grad():
-            projected = [m.project_planes(planes) for m in members]
-            self._stacked = [torch.cat([p[j] for p in projected], 1) for j in range(n_planes)]
+            self._projected = torch.cat([m.project_planes(planes) for m in members], 1)
+            self._raw = _stack_planes(planes, cfg.planes, first._dtype)
             self._convs = _grouped_convs(members, n_planes)
             linears = [[layer for layer in m.head_mlp if isinstance(layer, nn.Linear)]
                        for m in members]
@@ -606,23 +682,102 @@ class BoundRatios:
         return torch.cat(out, -1).reshape(self._n, *lead)
 
     def _chunk(self, h3: Tensor, S3: Tensor) -> Tensor:
+        """Member log-ratios of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
+        if torch.is_grad_enabled() and h3.requires_grad:
+            return _BoundLogRatios.apply(h3, S3, self)
+        with torch.no_grad():
+            return self._forward(h3, S3)[0]
+
+    def _forward(self, h3: Tensor, S3: Tensor, keep: bool = False) -> tuple[Tensor, tuple]:
+        """The log-ratios (no autograd) and, with ``keep``, what :meth:`_backward` needs."""
         cfg = self.config
-        inputs = self._first.prepare(self.planes, h3, None, validate=False)
-        n_planes, n = len(cfg.planes), self._n
-        # In-place ReLUs: no backward of cat, conv2d or baddbmm needs its own output.
-        x = torch.cat([_sample_windows(p, grid, cfg.crop_resolution)
-                       for p, grid in zip(self._stacked, inputs.grids, strict=True)], 1).relu_()
+        P, r, n = len(cfg.planes), cfg.crop_resolution, self._n
+        Bp, L, _ = h3.shape
+        geo = _grasp_geometry(cfg, h3)
+        psi = _psi(self._raw, geo.centre)
+        a0 = _sample_windows(self._projected, geo.grids, P, r).relu_()
+        acts = [a0]
         for weight, bias in self._convs:
-            x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=n_planes * n).relu_()
-        N = x.shape[0]
-        local = x.reshape(N, n_planes, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
-        s = (2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0)
-        shared = torch.cat([inputs.psi, inputs.grasp, s], -1) @ self._w1_shared  # (N, n * out)
+            acts.append(F.conv2d(acts[-1], weight, bias, stride=2, padding=1,
+                                 groups=P * n).relu_())
+        N = Bp * L
+        local = acts[-1].reshape(N, P, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
+        s = 2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0
+        pos = 2.0 * h3[..., :3].reshape(N, 3) / cfg.workspace_size - 1.0
+        shared = torch.cat([psi, pos, geo.orient.reshape(N, -1), s], -1) @ self._w1_shared
         z = torch.baddbmm(self._b1, local, self._w1_local)
         z = z + shared.reshape(N, n, -1).transpose(0, 1)
+        hidden = []
         for weight, bias in self._layers:
-            z = torch.baddbmm(bias, z.relu_(), weight)
-        return z.squeeze(-1).reshape(n, *inputs.shape)
+            hidden.append(z.relu_())
+            z = torch.baddbmm(bias, z, weight)
+        out = z.squeeze(-1).reshape(n, Bp, L)
+        return out, ((h3, geo, acts, hidden) if keep else ())
+
+    def _backward(self, grad: Tensor, saved: tuple) -> Tensor:
+        """``∂(Σ grad · log r_i) / ∂h3`` by the chain rule through :meth:`_forward`."""
+        h3, geo, acts, hidden = saved
+        cfg = self.config
+        P, r, n = len(cfg.planes), cfg.crop_resolution, self._n
+        Bp, L, G = h3.shape
+        N = Bp * L
+        # Fully connected heads, last layer first (ReLU masks from the kept activations).
+        g = grad.reshape(n, N, 1)
+        for (weight, _), a in zip(reversed(self._layers), reversed(hidden), strict=True):
+            g = _relu_backward(torch.bmm(g, weight.transpose(1, 2)), a)
+        g_local = torch.bmm(g, self._w1_local.transpose(1, 2))  # (n, N, local)
+        g_shared = g.transpose(0, 1).reshape(N, -1) @ self._w1_shared.t()  # (N, shared_in)
+        # Convolutions (input gradients only), then the window resampling.
+        g_a = g_local.reshape(n, N, P, -1).permute(1, 2, 0, 3).reshape(acts[-1].shape)
+        for (weight, _), a_out, a_in in zip(reversed(self._convs), reversed(acts[1:]),
+                                            reversed(acts[:-1]), strict=True):
+            g_a = torch.ops.aten.convolution_backward(
+                _relu_backward(g_a, a_out), a_in, weight, None, [2, 2], [1, 1], [1, 1], False,
+                [0, 0], P * n, [True, False, False])[0]
+        C = self._projected.shape[1]
+        g_w = _relu_backward(g_a, acts[0]).reshape(Bp, L, P, C, r, r).permute(2, 0, 3, 1, 4, 5)
+        g_grids = torch.ops.aten.grid_sampler_2d_backward(
+            g_w.reshape(P * Bp, C, L * r, r), self._projected, geo.grids, 0, 1, False,
+            [False, True])[1].reshape(P, Bp, L, r * r, 2)
+        c = cfg.feature_dim
+        g_psi = g_shared[:, :c].reshape(Bp, L, c).transpose(1, 2).unsqueeze(-1)
+        g_centre = g_grids.sum(-2) + torch.ops.aten.grid_sampler_2d_backward(
+            g_psi.repeat(P, 1, 1, 1), self._raw, geo.centre.reshape(P * Bp, L, 1, 2), 0, 1,
+            False, [False, True])[1].reshape(P, Bp, L, 2)
+        # Window centres and the grasp encoding → position.
+        g_u = h3.new_zeros(Bp, L, 3).index_add_(
+            -1, torch.tensor(_plane_columns(cfg.planes)),
+            2.0 * g_centre.permute(1, 2, 0, 3).reshape(Bp, L, 2 * P))
+        g_shared = g_shared.reshape(Bp, L, -1)
+        g_x = (g_u / (cfg.workspace_size * (1.0 + cfg.padding))
+               + g_shared[..., c:c + 3] * (2.0 / cfg.workspace_size))
+        # Orientation: the encoding itself and the turn of the xy window.
+        g_orient = g_shared[..., c + 3:c + 3 + geo.orient.shape[-1]].clone()
+        if cfg.rotate_crop and "xy" in cfg.planes:
+            offsets = _window_offsets(r, h3.dtype, h3.device) * _half_width(cfg)
+            g_turn = g_grids[cfg.planes.index("xy")].transpose(-1, -2) @ offsets  # (Bp, L, 2, 2)
+            g_d = torch.stack([g_turn[..., 0, 1] - g_turn[..., 1, 0],
+                               g_turn[..., 0, 0] + g_turn[..., 1, 1]], -1)
+            norm = geo.closing.norm(dim=-1, keepdim=True)
+            d = geo.closing / norm.clamp_min(_DEGENERATE)
+            g_closing = torch.where(norm > _DEGENERATE,
+                                    (g_d - d * (d * g_d).sum(-1, keepdim=True)) / norm, 0.0)
+            if cfg.dof == 6:
+                g_orient[..., [1, 4]] += g_closing
+            else:
+                g_orient += g_closing @ _YAW_CLOSING.to(g_closing).t()
+        o = h3[..., 3:]
+        if cfg.dof == 6:
+            s2 = (o * o).sum(-1, keepdim=True)
+            g_form = g_orient / s2  # gradient of the unnormalised quadratic form
+            g_s2 = -(g_form * geo.orient).sum(-1, keepdim=True)
+            g_qq = (g_form @ _QUAT_FORM.to(o).t()).reshape(Bp, L, 4, 4)
+            g_o = ((g_qq + g_qq.transpose(-1, -2)) @ o.unsqueeze(-1)).squeeze(-1) + 2.0 * o * g_s2
+        else:
+            u = geo.orient
+            g_o = (g_orient - u * (u * g_orient).sum(-1, keepdim=True)) / o.norm(dim=-1,
+                                                                                 keepdim=True)
+        return torch.cat([g_x, g_o], -1)
 
     def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
                  validate: bool = True) -> Tensor:
@@ -632,3 +787,30 @@ class BoundRatios:
         for part, size in zip(logs.split(self.sizes, 0), self.sizes, strict=True):
             total = total + torch.logsumexp(part, 0) - math.log(size)
         return total
+
+
+def _relu_backward(grad: Tensor, out: Tensor) -> Tensor:
+    """The gradient through ``out = relu(z)``: ``grad`` where ``out > 0``, else 0."""
+    return torch.ops.aten.threshold_backward(grad, out, 0.0)
+
+
+class _BoundLogRatios(torch.autograd.Function):
+    """:meth:`BoundRatios._forward` with its hand-written gradient in ``h`` (first order only).
+
+    One graph node instead of about a hundred: the planner's inner loop (a forward and a
+    backward pass per MAP step or leapfrog) spends most of its time on small tensors, where
+    autograd's bookkeeping costs as much as the arithmetic.
+    """
+
+    @staticmethod
+    def forward(ctx, h3: Tensor, S3: Tensor, bound: BoundRatios) -> Tensor:
+        out, saved = bound._forward(h3.detach(), S3, keep=True)
+        ctx.bound, ctx.saved = bound, saved
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: Tensor):
+        g = ctx.bound._backward(grad.contiguous(), ctx.saved)
+        ctx.saved = ()
+        return g, None, None
