@@ -178,10 +178,11 @@ def test_bound_ratios_equal_the_sum_of_ensembles(planes, cfg):
     OCC, conv_channels=(4, 4, 4), hidden=(16,), rotate_crop=False)],
     ids=["6dof", "4dof", "6dof-fixed-windows"])
 def test_bound_ratios_hand_written_gradient_equals_autograd(planes, cfg):
-    """BoundRatios differentiates h by hand (one graph node); autograd through the same forward
-    and through the ensembles must give the same gradient, also for orientations off the unit
-    sphere (the model may be evaluated there) and for a hand closing vertically (the xy window
-    then stays axis-aligned)."""
+    """BoundRatios differentiates h by hand (one graph node, convolutions as matrix products on
+    windows resampled at the taps); autograd through the same forward and through the
+    ensembles must give the same gradient, also for orientations off the unit sphere (the model
+    may be evaluated there) and for a hand closing vertically (the xy window then stays
+    axis-aligned)."""
     ens = [RatioEnsemble.from_config(RatioEnsembleConfig(cfg, 2), seed=3).eval()]
     ens[0].requires_grad_(False)
     pl = planes.select(1)
@@ -202,6 +203,8 @@ def test_bound_ratios_hand_written_gradient_equals_autograd(planes, cfg):
     g_auto, = torch.autograd.grad(auto.sum() + auto[3] * 2.0, h)
     torch.testing.assert_close(out, auto.detach(), atol=1e-6, rtol=0)
     torch.testing.assert_close(g, g_auto, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # the forward-only path (grouped convolutions) computes the same
+        torch.testing.assert_close(bound(h, S, validate=False), out.detach(), atol=1e-5, rtol=0)
     ref = ens[0](pl, h, S, validate=False)
     g_ref, = torch.autograd.grad(ref.sum() + ref[3] * 2.0, h)
     torch.testing.assert_close(g, g_ref, atol=1e-5, rtol=1e-4)
