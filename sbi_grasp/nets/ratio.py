@@ -35,7 +35,10 @@ Inference (:class:`BoundRatios`): a planner evaluates ``Σ_k log r̂_k`` of ever
 on one scene thousands of times (MAP steps, HMC leapfrogs). Bound to the scene, the members of
 all rounds run as one network: the projected planes and the fused convolution and
 fully-connected weights are computed once, the windows are resampled once for all members, and
-the members' heads run as batched matrix products.
+the members' heads run as batched matrix products. Gradient passes (the planner's inner loop,
+about 20 grasps at a time) resample the windows directly at the first convolution's taps, run
+both convolutions as batched matrix products, and differentiate ``h`` by hand in one graph
+node; forward-only passes (ranking thousands of candidates) keep grouped convolutions.
 """
 
 from __future__ import annotations
