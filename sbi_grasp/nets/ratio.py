@@ -35,10 +35,7 @@ Inference (:class:`BoundRatios`): a planner evaluates ``Σ_k log r̂_k`` of ever
 on one scene thousands of times (MAP steps, HMC leapfrogs). Bound to the scene, the members of
 all rounds run as one network: the projected planes and the fused convolution and
 fully-connected weights are computed once, the windows are resampled once for all members, and
-the members' heads run as batched matrix products. Gradient passes (the planner's inner loop,
-about 20 grasps at a time) resample the windows directly at the first convolution's taps, run
-both convolutions as batched matrix products, and differentiate ``h`` by hand in one graph
-node; forward-only passes (ranking thousands of candidates) keep grouped convolutions.
+the members' heads run as batched matrix products.
 """
 
 from __future__ import annotations
@@ -307,15 +304,11 @@ class _Geometry(NamedTuple):
     orient: Tensor  # (Bp, L, 9) rotation matrices flattened, or (Bp, L, 2) unit yaw vectors
     closing: Tensor  # (Bp, L, 2): the hand's closing axis projected onto xy
     centre: Tensor  # (n_planes, Bp, L, 2): window centres in grid units [-1, 1]
-    grids: Tensor  # (n_planes * Bp, L, K, 2): the K sample points of every window
+    grids: Tensor  # (n_planes * Bp, L, r * r, 2): the sample points of every window
 
 
-def _grasp_geometry(cfg: RatioConfig, h3: Tensor, offsets: Tensor | None = None) -> _Geometry:
-    """Orientation encoding and window grids of grasps ``h3: (Bp, L, G)`` (differentiable).
-
-    ``offsets``: ``(K, 2)`` sample positions in the window's own unit square (default: the
-    ``r x r`` pixel centres); the grids then hold ``(n_planes * Bp, L, K, 2)``.
-    """
+def _grasp_geometry(cfg: RatioConfig, h3: Tensor) -> _Geometry:
+    """Orientation encoding and window grids of grasps ``h3: (Bp, L, G)`` (differentiable)."""
     Bp, L, _ = h3.shape
     x, o = h3[..., :3], h3[..., 3:]
     n_planes, r = len(cfg.planes), cfg.crop_resolution
@@ -329,9 +322,7 @@ def _grasp_geometry(cfg: RatioConfig, h3: Tensor, offsets: Tensor | None = None)
     uvw = normalize_coordinates(x, cfg.workspace_size, cfg.padding)
     centre = 2.0 * uvw[..., _plane_columns(cfg.planes)] - 1.0  # (Bp, L, n_planes * 2)
     centre = centre.reshape(Bp, L, n_planes, 2).permute(2, 0, 1, 3)
-    if offsets is None:
-        offsets = _window_offsets(r, x.dtype, x.device)
-    offsets = offsets * _half_width(cfg)
+    offsets = _window_offsets(r, x.dtype, x.device) * _half_width(cfg)  # (r * r, 2)
     shifts = [offsets @ _xy_turn(closing).transpose(-1, -2)
               if name == "xy" and cfg.rotate_crop else offsets.expand(Bp, L, *offsets.shape)
               for name in cfg.planes]
@@ -622,56 +613,6 @@ class RatioEnsemble(nn.Module):
         return torch.logsumexp(logs, 0) - math.log(len(self.members))
 
 
-def _conv_out(size: int) -> int:
-    """Output side of a 3x3 convolution with stride 2 and padding 1 on ``size`` pixels."""
-    return (size - 1) // 2 + 1
-
-
-def _conv_taps(r: int, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """Sample positions of the first convolution's taps on an ``r x r`` window, and their mask.
-
-    Returns ``(r1² * 9, 2)`` positions in the window's unit square (output pixel major, then
-    the 3x3 taps row by row; as :func:`_window_offsets`), and ``(r1² * 9,)``: 1 for a tap on a
-    window pixel, 0 for one in the zero padding.
-    """
-    t = (torch.arange(-1, r + 1, dtype=torch.float64) * 2 + 1) / r - 1  # pixel -1 .. r
-    r1 = _conv_out(r)
-    rows = (2 * torch.arange(r1).reshape(r1, 1, 1, 1) - 1 + torch.arange(3).reshape(1, 1, 3, 1)
-            ).expand(r1, r1, 3, 3)
-    cols = (2 * torch.arange(r1).reshape(1, r1, 1, 1) - 1 + torch.arange(3).reshape(1, 1, 1, 3)
-            ).expand(r1, r1, 3, 3)
-    positions = torch.stack([t[cols + 1], t[rows + 1]], -1).reshape(-1, 2)
-    inside = (rows >= 0) & (rows < r) & (cols >= 0) & (cols < r)
-    return positions.to(dtype), inside.reshape(-1).to(dtype)
-
-
-def _matrix_convs(members: Sequence[RatioEstimator], cfg: RatioConfig
-                  ) -> list[tuple[Tensor, Tensor]]:
-    """The members' two 3x3 convolutions as batched matrices, a group per (plane, member).
-
-    First: ``(groups, k1 * 9, k2)`` acting on the taps of one output pixel (channel, tap
-    order). Second: the whole map of one group, ``(groups, r1² * k2, r2² * k3)``, from (pixel,
-    channel) to (pixel, channel) order, built by convolving the unit inputs. Biases
-    ``(groups, 1, ·)`` in the same orders.
-    """
-    P = len(cfg.planes)
-    k1, k2, k3 = cfg.conv_channels
-    r1 = _conv_out(cfg.crop_resolution)
-    r2 = _conv_out(r1)
-    first, second = [], []
-    for j in range(P):
-        for m in members:
-            w1, b1 = (t.chunk(P, 0)[j] for t in (m.local[1].weight, m.local[1].bias))
-            w2, b2 = (t.chunk(P, 0)[j] for t in (m.local[3].weight, m.local[3].bias))
-            first.append((w1.reshape(k2, k1 * 9).t(), b1.reshape(1, k2)))
-            unit = torch.eye(r1 * r1 * k2, dtype=w2.dtype).reshape(-1, r1, r1, k2)
-            image = F.conv2d(unit.permute(0, 3, 1, 2), w2, None, stride=2, padding=1)
-            second.append((image.permute(0, 2, 3, 1).reshape(r1 * r1 * k2, r2 * r2 * k3),
-                           b2.repeat(r2 * r2).reshape(1, -1)))
-    return [(torch.stack([w for w, _ in layer]).contiguous(),
-             torch.stack([b for _, b in layer]).contiguous()) for layer in (first, second)]
-
-
 class BoundRatios:
     """``Σ_k log r̂_k(S | h, o, P)`` of frozen ensembles (one per round) bound to one scene.
 
@@ -710,25 +651,15 @@ class BoundRatios:
         with torch.no_grad():
             self._projected = torch.cat([m.project_planes(planes) for m in members], 1)
             self._raw = _stack_planes(planes, cfg.planes, first._dtype)
-            self._taps, self._tap_mask = _conv_taps(cfg.crop_resolution, first._dtype)
-            (self._conv1, self._bias1), (self._conv2, self._bias2) = _matrix_convs(
-                members, cfg)
+            self._convs = _grouped_convs(members, n_planes)
             linears = [[layer for layer in m.head_mlp if isinstance(layer, nn.Linear)]
                        for m in members]
             k3 = cfg.conv_channels[2]
-            r2 = _conv_out(_conv_out(cfg.crop_resolution))
-            self._local_dim = n_planes * k3 * r2 * r2
+            r_out = math.ceil(math.ceil(cfg.crop_resolution / 2) / 2)
+            self._local_dim = n_planes * k3 * r_out * r_out
             w1 = torch.stack([lin[0].weight for lin in linears])  # (n, out, in)
-            # First layer: the local features differ per member, [ψ, grasp, s] are shared. Its
-            # local inputs are reordered from (plane, channel, pixel) to the (plane, pixel,
-            # channel) order in which the matrix form of the second convolution yields them.
-            local = w1[..., :self._local_dim].reshape(n, -1, n_planes, k3, r2 * r2)
-            self._w1_local = local.permute(0, 2, 4, 3, 1).reshape(
-                n, self._local_dim, -1).contiguous()  # (n, local_in, out)
-            # Forward-only passes (ranking thousands of grasps) run the convolutions as
-            # grouped ones on the r x r windows, local inputs in (plane, channel, pixel) order.
-            self._convs = _grouped_convs(members, n_planes)
-            self._w1_local_grouped = w1[..., :self._local_dim].transpose(1, 2).contiguous()
+            # First layer: the local features differ per member, [ψ, grasp, s] are shared.
+            self._w1_local = w1[..., :self._local_dim].transpose(1, 2).contiguous()
             self._w1_shared = w1[..., self._local_dim:].reshape(
                 n * w1.shape[1], -1).t().contiguous()  # (shared_in, n * out)
             self._b1 = torch.stack([lin[0].bias for lin in linears]).unsqueeze(1)
@@ -754,134 +685,25 @@ class BoundRatios:
 
     def _chunk(self, h3: Tensor, S3: Tensor) -> Tensor:
         """Member log-ratios of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
-        if torch.is_grad_enabled() and h3.requires_grad:
-            return _BoundLogRatios.apply(h3, S3, self)
-        with torch.no_grad():
-            return self._evaluate(h3, S3)
-
-    def _evaluate(self, h3: Tensor, S3: Tensor) -> Tensor:
-        """:meth:`_forward` without a gradient: the windows resampled once per pixel and the
-        convolutions grouped (faster for many grasps; the same function)."""
         cfg = self.config
         P, n = len(cfg.planes), self._n
         Bp, L, _ = h3.shape
         N = Bp * L
         geo = _grasp_geometry(cfg, h3)
+        # In-place ReLUs: no backward of the resampling, conv2d or baddbmm needs its output.
         x = _sample_windows(self._projected, geo.grids, P, cfg.crop_resolution).relu_()
         for weight, bias in self._convs:
             x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=P * n).relu_()
         local = x.reshape(N, P, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
-        z = torch.baddbmm(self._b1, local, self._w1_local_grouped)
-        return self._heads(z, h3, S3, geo)
-
-    def _heads(self, z: Tensor, h3: Tensor, S3: Tensor, geo: _Geometry,
-               hidden: list | None = None) -> Tensor:
-        """Add the shared inputs [ψ, grasp, s] to the first layer's local part ``z`` and run
-        the remaining layers; with ``hidden`` a list, the layers' inputs are appended to it."""
-        cfg = self.config
-        n = self._n
-        Bp, L, _ = h3.shape
-        N = Bp * L
         psi = _psi(self._raw, geo.centre)
-        s = 2.0 * S3.reshape(-1, 1).to(z.dtype) - 1.0
+        s = 2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0
         pos = 2.0 * h3[..., :3].reshape(N, 3) / cfg.workspace_size - 1.0
         shared = torch.cat([psi, pos, geo.orient.reshape(N, -1), s], -1) @ self._w1_shared
+        z = torch.baddbmm(self._b1, local, self._w1_local)
         z = z + shared.reshape(N, n, -1).transpose(0, 1)
         for weight, bias in self._layers:
-            z = z.relu_()
-            if hidden is not None:
-                hidden.append(z)
-            z = torch.baddbmm(bias, z, weight)
+            z = torch.baddbmm(bias, z.relu_(), weight)
         return z.squeeze(-1).reshape(n, Bp, L)
-
-    def _forward(self, h3: Tensor, S3: Tensor, keep: bool = False) -> tuple[Tensor, tuple]:
-        """The log-ratios (no autograd) and, with ``keep``, what :meth:`_backward` needs.
-
-        The windows are resampled directly at the first convolution's taps (im2col by
-        sampling: ``r1² x 9`` points per window, zero where a tap falls in the padding), so
-        both convolutions are batched matrix products with a group per (plane, member).
-        """
-        cfg = self.config
-        P, n = len(cfg.planes), self._n
-        k1 = cfg.conv_channels[0]
-        Bp, L, _ = h3.shape
-        N = Bp * L
-        geo = _grasp_geometry(cfg, h3, self._taps)
-        taps = F.grid_sample(self._projected, geo.grids, mode="bilinear", padding_mode="border",
-                             align_corners=False).relu_() * self._tap_mask  # (P*Bp, n*k1, L, K)
-        cols = taps.reshape(P, Bp, n, k1, L, -1, 9).permute(0, 2, 1, 4, 5, 3, 6).reshape(
-            P * n, -1, k1 * 9)  # (groups, N * r1², k1 * 9)
-        a1 = torch.baddbmm(self._bias1, cols, self._conv1).relu_()  # (groups, N * r1², k2)
-        a2 = torch.baddbmm(self._bias2, a1.reshape(P * n, N, -1), self._conv2).relu_()
-        local = a2.reshape(P, n, N, -1).permute(1, 2, 0, 3).reshape(n, N, -1)
-        hidden: list[Tensor] = []
-        out = self._heads(torch.baddbmm(self._b1, local, self._w1_local), h3, S3, geo, hidden)
-        return out, ((h3, geo, taps, a1, a2, hidden) if keep else ())
-
-    def _backward(self, grad: Tensor, saved: tuple) -> Tensor:
-        """``∂(Σ grad · log r_i) / ∂h3`` by the chain rule through :meth:`_forward`."""
-        h3, geo, taps, a1, a2, hidden = saved
-        cfg = self.config
-        P, n = len(cfg.planes), self._n
-        k1 = cfg.conv_channels[0]
-        Bp, L, G = h3.shape
-        N = Bp * L
-        # Fully connected heads, last layer first (ReLU masks from the kept activations).
-        g = grad.reshape(n, N, 1)
-        for (weight, _), a in zip(reversed(self._layers), reversed(hidden), strict=True):
-            g = _relu_backward(torch.bmm(g, weight.transpose(1, 2)), a)
-        g_local = torch.bmm(g, self._w1_local.transpose(1, 2))  # (n, N, local)
-        g_shared = g.transpose(0, 1).reshape(N, -1) @ self._w1_shared.t()  # (N, shared_in)
-        # The two convolutions as matrix products, then the resampling at the taps.
-        g_a2 = g_local.reshape(n, N, P, -1).permute(2, 0, 1, 3).reshape(a2.shape)
-        g_a1 = torch.bmm(_relu_backward(g_a2, a2), self._conv2.transpose(1, 2))
-        g_cols = torch.bmm(_relu_backward(g_a1.reshape(a1.shape), a1),
-                           self._conv1.transpose(1, 2))
-        K = taps.shape[-1]
-        g_taps = g_cols.reshape(P, n, Bp, L, K // 9, k1, 9).permute(0, 2, 1, 5, 3, 4, 6)
-        g_taps = _relu_backward(g_taps.reshape(taps.shape), taps)  # zero at padding taps
-        g_grids = torch.ops.aten.grid_sampler_2d_backward(
-            g_taps, self._projected, geo.grids, 0, 1, False, [False, True])[1].reshape(
-            P, Bp, L, K, 2)
-        c = cfg.feature_dim
-        g_psi = g_shared[:, :c].reshape(Bp, L, c).transpose(1, 2).unsqueeze(-1)
-        g_centre = g_grids.sum(-2) + torch.ops.aten.grid_sampler_2d_backward(
-            g_psi.repeat(P, 1, 1, 1), self._raw, geo.centre.reshape(P * Bp, L, 1, 2), 0, 1,
-            False, [False, True])[1].reshape(P, Bp, L, 2)
-        # Window centres and the grasp encoding → position.
-        g_u = h3.new_zeros(Bp, L, 3).index_add_(
-            -1, torch.tensor(_plane_columns(cfg.planes)),
-            2.0 * g_centre.permute(1, 2, 0, 3).reshape(Bp, L, 2 * P))
-        g_shared = g_shared.reshape(Bp, L, -1)
-        g_x = (g_u / (cfg.workspace_size * (1.0 + cfg.padding))
-               + g_shared[..., c:c + 3] * (2.0 / cfg.workspace_size))
-        # Orientation: the encoding itself and the turn of the xy window.
-        g_orient = g_shared[..., c + 3:c + 3 + geo.orient.shape[-1]].clone()
-        if cfg.rotate_crop and "xy" in cfg.planes:
-            offsets = self._taps * _half_width(cfg)
-            g_turn = g_grids[cfg.planes.index("xy")].transpose(-1, -2) @ offsets  # (Bp, L, 2, 2)
-            g_d = torch.stack([g_turn[..., 0, 1] - g_turn[..., 1, 0],
-                               g_turn[..., 0, 0] + g_turn[..., 1, 1]], -1)
-            norm = geo.closing.norm(dim=-1, keepdim=True)
-            d = geo.closing / norm.clamp_min(_DEGENERATE)
-            g_closing = torch.where(norm > _DEGENERATE,
-                                    (g_d - d * (d * g_d).sum(-1, keepdim=True)) / norm, 0.0)
-            if cfg.dof == 6:
-                g_orient[..., [1, 4]] += g_closing
-            else:
-                g_orient += g_closing @ _YAW_CLOSING.to(g_closing).t()
-        o = h3[..., 3:]
-        if cfg.dof == 6:
-            s2 = (o * o).sum(-1, keepdim=True)
-            g_form = g_orient / s2  # gradient of the unnormalised quadratic form
-            g_s2 = -(g_form * geo.orient).sum(-1, keepdim=True)
-            g_qq = (g_form @ _QUAT_FORM.to(o).t()).reshape(Bp, L, 4, 4)
-            g_o = ((g_qq + g_qq.transpose(-1, -2)) @ o.unsqueeze(-1)).squeeze(-1) + 2.0 * o * g_s2
-        else:
-            u = geo.orient
-            g_o = (g_orient - u * (u * g_orient).sum(-1, keepdim=True)) / o.norm(dim=-1,
-                                                                                 keepdim=True)
-        return torch.cat([g_x, g_o], -1)
 
     def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
                  validate: bool = True) -> Tensor:
@@ -891,30 +713,3 @@ class BoundRatios:
         for part, size in zip(logs.split(self.sizes, 0), self.sizes, strict=True):
             total = total + torch.logsumexp(part, 0) - math.log(size)
         return total
-
-
-def _relu_backward(grad: Tensor, out: Tensor) -> Tensor:
-    """The gradient through ``out = relu(z)``: ``grad`` where ``out > 0``, else 0."""
-    return torch.ops.aten.threshold_backward(grad, out, 0.0)
-
-
-class _BoundLogRatios(torch.autograd.Function):
-    """:meth:`BoundRatios._forward` with its hand-written gradient in ``h`` (first order only).
-
-    One graph node instead of about a hundred: the planner's inner loop (a forward and a
-    backward pass per MAP step or leapfrog) spends most of its time on small tensors, where
-    autograd's bookkeeping costs as much as the arithmetic.
-    """
-
-    @staticmethod
-    def forward(ctx, h3: Tensor, S3: Tensor, bound: BoundRatios) -> Tensor:
-        out, saved = bound._forward(h3.detach(), S3, keep=True)
-        ctx.bound, ctx.saved = bound, saved
-        return out
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, grad: Tensor):
-        g = ctx.bound._backward(grad.contiguous(), ctx.saved)
-        ctx.saved = ()
-        return g, None, None

@@ -177,16 +177,14 @@ def test_bound_ratios_equal_the_sum_of_ensembles(planes, cfg):
 @pytest.mark.parametrize("cfg", [CFG6, CFG4, RatioConfig.for_occupancy(
     OCC, conv_channels=(4, 4, 4), hidden=(16,), rotate_crop=False)],
     ids=["6dof", "4dof", "6dof-fixed-windows"])
-def test_bound_ratios_hand_written_gradient_equals_autograd(planes, cfg):
-    """BoundRatios differentiates h by hand (one graph node, convolutions as matrix products on
-    windows resampled at the taps); autograd through the same forward and through the
-    ensembles must give the same gradient, also for orientations off the unit sphere (the model
-    may be evaluated there) and for a hand closing vertically (the xy window then stays
-    axis-aligned)."""
-    ens = [RatioEnsemble.from_config(RatioEnsembleConfig(cfg, 2), seed=3).eval()]
-    ens[0].requires_grad_(False)
+def test_bound_ratios_gradient_off_the_sphere_and_for_vertical_closing(planes, cfg):
+    """BoundRatios' gradient equals the ensemble's also for orientations off the unit sphere
+    (the model may be evaluated there) and for a hand closing vertically (the xy window then
+    stays axis-aligned)."""
+    ens = RatioEnsemble.from_config(RatioEnsembleConfig(cfg, 2), seed=3).eval()
+    ens.requires_grad_(False)
     pl = planes.select(1)
-    bound = BoundRatios(ens, pl, chunk_size=16)
+    bound = BoundRatios([ens], pl, chunk_size=16)
     h = grasps(30, 11, cfg.dof)
     h[:10, 3:] *= 1.7  # not unit
     if cfg.dof == 6:  # hand y axis along +z and -z: no turn of the xy window
@@ -196,23 +194,11 @@ def test_bound_ratios_hand_written_gradient_equals_autograd(planes, cfg):
     h = h.requires_grad_(True)
     out = bound(h, S, validate=False)
     g, = torch.autograd.grad(out.sum() + out[3] * 2.0, h)
-    # Autograd through the very same forward (no hand-written backward).
-    h3 = h.reshape(1, 30, -1)
-    members = bound._forward(h3, S.reshape(1, 30))[0].reshape(2, 30)
-    auto = torch.logsumexp(members, 0) - math.log(2)
-    g_auto, = torch.autograd.grad(auto.sum() + auto[3] * 2.0, h)
-    torch.testing.assert_close(out, auto.detach(), atol=1e-6, rtol=0)
-    torch.testing.assert_close(g, g_auto, atol=1e-5, rtol=1e-4)
-    with torch.no_grad():  # the forward-only path (grouped convolutions) computes the same
-        torch.testing.assert_close(bound(h, S, validate=False), out.detach(), atol=1e-5, rtol=0)
-    ref = ens[0](pl, h, S, validate=False)
+    ref = ens(pl, h, S, validate=False)
     g_ref, = torch.autograd.grad(ref.sum() + ref[3] * 2.0, h)
+    torch.testing.assert_close(out, ref.detach(), atol=1e-5, rtol=0)
     torch.testing.assert_close(g, g_ref, atol=1e-5, rtol=1e-4)
     assert g.abs().sum() > 0
-    with pytest.raises(RuntimeError):  # first-order only, and says so
-        out2 = bound(h, S, validate=False).sum()
-        g2, = torch.autograd.grad(out2, h, create_graph=True)
-        torch.autograd.grad(g2.sum(), h)
 
 
 def test_ensemble_refuses_mixed_configurations():
