@@ -1,11 +1,12 @@
 """Planning time per grasp with the shipped models: MAP (1800 candidates, top 20, 100 steps).
 
 Point clouds come from packed scenes of the evaluation objects ($SBI_GRASP_OBJECTS, test split,
-or the embedded set). Prints the median over scenes for 1 and 2 torch threads. With
-``--compare``, one thread only, and every plan is also made with each round's ensemble evaluated
-on its own (the path before ``BoundRatios``), alternating, for a side-by-side ratio.
+or the embedded set). Prints the median over scenes (encoding included) for 1 and 2 torch
+threads. With ``--compare DIR`` (one thread), every scene is planned with the shipped 6-DoF
+model and with the trained model in ``DIR`` (an SNRE run directory or a model folder, e.g. an
+earlier architecture), alternating, for a side-by-side ratio.
 
-    python benchmarks/bench_planner.py [--scenes 5] [--compare]
+    python benchmarks/bench_planner.py [--scenes 5] [--compare DIR]
 """
 
 from __future__ import annotations
@@ -40,36 +41,26 @@ def clouds(n: int) -> list[np.ndarray]:
     return out
 
 
-def separate_ensembles(post) -> None:
-    """Make ``post`` evaluate each round's ensemble on its own (no ``BoundRatios``)."""
-    def one(ensemble):
-        def log_ratio(h, s):
-            flat = h.reshape(-1, h.shape[-1])
-            out = ensemble(post.planes, flat, s.reshape(-1).expand(len(flat)), validate=False)
-            return out.reshape(h.shape[:-1])
-        return log_ratio
-    post._ratio_fns = lambda: [one(e) for e in post.ratios]
-
-
-def compare(pcs) -> None:
+def compare(pcs, baseline_dir: str) -> None:
     from inference.models_store import load_trained
 
     torch.set_num_threads(1)
-    print(f"{'model':<22} {'separate s':>11} {'bound s':>8} {'median ratio':>13}")
-    for name in ("packed_6dof", "packed_6dof_topdown", "topdown_4dof"):
-        trained = load_trained(None, model=name)
+    models = {"shipped packed_6dof": load_trained(None, model="packed_6dof"),
+              baseline_dir: load_trained(baseline_dir)}
+    for trained in models.values():
         trained.posterior(pcs[0]).map(seed=0)  # warm-up
-        times = {"separate": [], "bound": []}
-        for i, P in enumerate(pcs):
-            for mode in times:
-                post = trained.posterior(P)
-                if mode == "separate":
-                    separate_ensembles(post)
-                t0 = time.perf_counter()
-                post.map(seed=i)
-                times[mode].append(time.perf_counter() - t0)
-        a, b = np.array(times["separate"]), np.array(times["bound"])
-        print(f"{name:<22} {np.median(a):11.3f} {np.median(b):8.3f} {np.median(a / b):13.2f}")
+    times = {name: [] for name in models}
+    for i, P in enumerate(pcs):
+        for name, trained in models.items():
+            t0 = time.perf_counter()
+            trained.posterior(P).map(seed=i)
+            times[name].append(time.perf_counter() - t0)
+    base = np.array(times[baseline_dir])
+    print(f"{'model':<28} {'MAP median s':>13} {'min':>6} {'max':>6} {'baseline / this':>16}")
+    for name, t in times.items():
+        t = np.array(t)
+        print(f"{name:<28} {np.median(t):13.3f} {t.min():6.3f} {t.max():6.3f} "
+              f"{np.median(base / t):16.2f}")
 
 
 def main() -> None:
@@ -77,11 +68,12 @@ def main() -> None:
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--scenes", type=int, default=5)
-    parser.add_argument("--compare", action="store_true")
+    parser.add_argument("--compare", metavar="DIR", default=None,
+                        help="plan side by side with the trained model in DIR")
     args = parser.parse_args()
     pcs = clouds(args.scenes)
-    if args.compare:
-        compare(pcs)
+    if args.compare is not None:
+        compare(pcs, args.compare)
         return
     print(f"{'model':<22} {'threads':>7} {'MAP median s':>13} {'min':>6} {'max':>6}")
     for name in ("packed_6dof", "packed_6dof_topdown", "topdown_4dof"):

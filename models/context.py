@@ -47,16 +47,25 @@ class GraspContext:
     workspace: Workspace = field(default_factory=Workspace)
     simulate: Callable[[torch.Tensor], torch.Tensor] | None = None
     extra: dict = field(default_factory=dict)
+    _bound: Any = field(default=None, init=False, repr=False, compare=False)
 
     def occupancy_logits(self, x: torch.Tensor) -> torch.Tensor:
         """Occupancy logits of points ``x: (N, 3)`` → ``(N,)`` on the encoded scene.
 
         The points come from a position site (the prior's own proposals, or values in its
         support), so they are not checked call by call: this runs in every MAP step and leapfrog.
+        The network is bound to the planes once (:class:`~sbi_grasp.nets.convonet.BoundOccupancy`,
+        rebuilt when ``planes`` or ``occupancy`` is replaced).
         """
         if self.occupancy is None or self.planes is None:
             raise ValueError("this context has no occupancy network or encoded point cloud")
-        return self.occupancy.logits(self.planes, x[None], validate=False)[0]
+        bound = self._bound
+        if bound is None or bound[0] is not self.occupancy or bound[1] is not self.planes:
+            from sbi_grasp.nets.convonet import BoundOccupancy
+
+            bound = self._bound = (self.occupancy, self.planes,
+                                   BoundOccupancy(self.occupancy, self.planes))
+        return bound[2](x)
 
 
 class SimulatedGrasp(TorchDistribution):

@@ -50,6 +50,7 @@ __all__ = [
     "normalize_coordinates",
     "plane_coordinates",
     "sample_plane_features",
+    "BoundOccupancy",
     "check_points",
     "check_queries",
 ]
@@ -462,3 +463,58 @@ class ConvOccupancyNet(nn.Module):
     def forward(self, points: Tensor, x: Tensor, *, validate: bool = True) -> Tensor:
         """Occupancy logits of queries ``x: (B, *, 3)`` in clouds ``points: (B, N, 3)``."""
         return self.logits(self.encode(points, validate=validate), x, validate=validate)
+
+
+class BoundOccupancy:
+    """Occupancy logits on one encoded scene, the network's weights arranged once.
+
+    Numerically :meth:`ConvOccupancyNet.logits` (up to float rounding) and differentiable in
+    ``x``; the network and the planes are constants. The three planes are sampled in one call,
+    the decoder's per-block projections of ψ are one matrix product, and the layers are plain
+    ``addmm`` calls: about a third of the operations, which is what counts when a planner
+    queries 20 points per step.
+
+    Args:
+        net: the occupancy network (frozen).
+        planes: the encoded scene (batch 1).
+    """
+
+    def __init__(self, net: ConvOccupancyNet, planes: Planes) -> None:
+        if planes.batch_size != 1:
+            raise ValueError(f"BoundOccupancy binds one scene, got planes of batch "
+                             f"{planes.batch_size}")
+        net._check_planes(planes)
+        cfg = net.config
+        self.workspace_size, self.padding = cfg.workspace_size, cfg.padding
+        dtype = net._dtype
+        dec = net.decoder
+        with torch.no_grad():
+            self._planes = torch.cat([planes.get(n).to(dtype) for n in PLANE_AXES], 0)
+            self._columns = [axis for name in PLANE_AXES for axis in PLANE_AXES[name]]
+            self._fc_p = (dec.fc_p.bias.clone(), dec.fc_p.weight.t().contiguous())
+            self._fc_c = (torch.cat([fc.bias for fc in dec.fc_c]),
+                          torch.cat([fc.weight for fc in dec.fc_c]).t().contiguous())
+            self._blocks = [(block.fc_0.bias.clone(), block.fc_0.weight.t().contiguous(),
+                             block.fc_1.bias.clone(), block.fc_1.weight.t().contiguous(),
+                             None if block.shortcut is None
+                             else block.shortcut.weight.t().contiguous())
+                            for block in dec.blocks]
+            self._fc_out = (dec.fc_out.bias.clone(), dec.fc_out.weight.t().contiguous())
+        self._dtype = dtype
+
+    def __call__(self, x: Tensor) -> Tensor:
+        """Logits at ``x: (N, 3)`` (F_S metres, unchecked) → ``(N,)``."""
+        x = x.to(self._dtype)
+        N = x.shape[0]
+        u = normalize_coordinates(x, self.workspace_size, self.padding)
+        # A contiguous grid: grid_sample ran 5x slower on the transposed view.
+        grid = (2.0 * u[:, self._columns] - 1.0).reshape(N, 3, 1, 2).transpose(0, 1).contiguous()
+        psi = F.grid_sample(self._planes, grid, mode="bilinear", padding_mode="border",
+                            align_corners=False).sum(0).reshape(-1, N).t().contiguous()
+        net = torch.addmm(self._fc_p[0], x / self.workspace_size - 0.5, self._fc_p[1])
+        cond = torch.addmm(self._fc_c[0], psi, self._fc_c[1]).chunk(len(self._blocks), -1)
+        for (b0, w0, b1, w1, shortcut), c in zip(self._blocks, cond, strict=True):
+            net = net + c
+            dx = torch.addmm(b1, torch.addmm(b0, net.relu(), w0).relu_(), w1)
+            net = (net if shortcut is None else net @ shortcut) + dx
+        return torch.addmm(self._fc_out[0], net.relu(), self._fc_out[1]).squeeze(-1)

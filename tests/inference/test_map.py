@@ -105,6 +105,29 @@ def test_seeded_and_global_rng_untouched():
     assert torch.equal(a["x"], b["x"]) and torch.equal(a["q"], b["q"])
 
 
+def test_steps_run_on_their_own_thread_count_and_restore_the_callers():
+    seen = []
+
+    def spying_model():
+        model()
+        seen.append(torch.get_num_threads())
+
+    torch.set_num_threads(2)
+    try:
+        a = map_estimate(spying_model, num_candidates=50, top_k=3, num_steps=4, seed=1)
+        assert torch.get_num_threads() == 2
+        # Discovery, drawing and ranking on the caller's 2 threads; the 5 step evaluations on 1.
+        assert seen[-5:] == [1] * 5 and seen[0] == 2
+        b = map_estimate(spying_model, num_candidates=50, top_k=3, num_steps=4, seed=1,
+                         step_threads=None)
+        assert seen[-5:] == [2] * 5
+        torch.testing.assert_close(a["x"], b["x"], atol=1e-6, rtol=0)
+    finally:
+        torch.set_num_threads(1)
+    with pytest.raises(ValueError, match="step_threads"):
+        map_estimate(model, step_threads=0)
+
+
 def test_bad_inputs():
     q = torch.nn.functional.normalize(torch.randn(4, 4), dim=-1)
     x = torch.rand(4, 3) * 0.3

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from sbi_grasp.nets.convonet import (
+    BoundOccupancy,
     ConvOccupancyNet,
     ConvONetConfig,
     Planes,
@@ -158,3 +159,42 @@ def test_bad_points_and_queries_raise(net):
         net.logits(planes, torch.full((1, 4, 3), -0.2))
     with pytest.raises(ValueError, match="shape"):
         net.logits(planes, P[..., :2])
+
+
+def test_bound_occupancy_equals_the_network_and_its_gradient(net):
+    """The scene-bound decoder (one resampling call, merged ψ projections, addmm layers) is the
+    network's function, inside the workspace and beyond it (border clamping), with the same
+    gradient; fc_1 is zero at initialisation, so it is filled to exercise the residual path."""
+    gen = torch.Generator().manual_seed(3)
+    trained = ConvOccupancyNet(SMALL, seed=1).eval()
+    with torch.no_grad():
+        for block in trained.decoder.blocks:
+            block.fc_1.weight.normal_(0, 0.3, generator=gen)
+        planes = trained.encode(_cloud(gen, 1, 512))
+    bound = BoundOccupancy(trained, planes)
+    x = (torch.rand(300, 3, generator=gen) * 0.4 - 0.05).requires_grad_(True)
+    ref = trained.logits(planes, x[None], validate=False)[0]
+    out = bound(x)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=1e-5)
+    g_ref, = torch.autograd.grad(ref.sum(), x)
+    g, = torch.autograd.grad(bound(x).sum(), x)
+    torch.testing.assert_close(g, g_ref, atol=1e-4, rtol=1e-4)
+    assert g.abs().sum() > 0
+    with pytest.raises(ValueError, match="one scene"):
+        BoundOccupancy(trained, Planes(*(torch.cat([p, p]) for p in planes)))
+
+
+def test_context_rebinds_when_the_planes_change(net):
+    from models.context import GraspContext
+
+    gen = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        a, b = net.encode(_cloud(gen, 1, 256)), net.encode(_cloud(gen, 1, 256))
+    ctx = GraspContext(planes=a, occupancy=net)
+    x = 0.3 * torch.rand(50, 3, generator=gen)
+    with torch.no_grad():
+        torch.testing.assert_close(ctx.occupancy_logits(x), net.logits(a, x), atol=1e-5, rtol=0)
+        ctx.planes = b
+        torch.testing.assert_close(ctx.occupancy_logits(x), net.logits(b, x), atol=1e-5, rtol=0)
+    with pytest.raises(ValueError, match="no occupancy network"):
+        GraspContext().occupancy_logits(x)
