@@ -14,9 +14,8 @@ __all__ = ["main"]
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               envvar="SBI_GRASP_THREADS",
               help="torch threads of this process: the MAP's prior draws and ranking use "
-                   "them (its refinement steps always run on one), as do HMC and training; 2 "
-                   "on an idle 2-core machine plans faster, and more threads than free cores "
-                   "oversubscribe a busy one")
+                   "them (its refinement steps always run on one), as do HMC and training; "
+                   "more threads than free cores oversubscribe a busy machine")
 def main(threads: int) -> None:
     """Grasp planning by simulation-based Bayesian inference."""
     import torch
