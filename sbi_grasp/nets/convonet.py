@@ -30,6 +30,7 @@ linear projection of ``ψ``:  ``n_0 = W_p p``,  ``n_{k+1} = block_k(n_k + W_k ψ
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -50,6 +51,7 @@ __all__ = [
     "normalize_coordinates",
     "plane_coordinates",
     "sample_plane_features",
+    "plane_columns",
     "BoundOccupancy",
     "check_points",
     "check_queries",
@@ -196,6 +198,12 @@ def plane_coordinates(u: Tensor, plane: str) -> Tensor:
     """The two plane coordinates (column, row) of ``u: (*, 3)`` on ``plane`` → ``(*, 2)``."""
     a, b = PLANE_AXES[plane]
     return u[..., [a, b]]
+
+
+def plane_columns(planes: Sequence[str]) -> list[int]:
+    """The columns of ``u: (*, 3)`` that :func:`plane_coordinates` reads for each of ``planes``,
+    concatenated: ``u[..., plane_columns(names)]`` holds every plane's coordinates at once."""
+    return [axis for name in planes for axis in PLANE_AXES[name]]
 
 
 def _cell_index(u: Tensor, plane: str, resolution: int) -> Tensor:
@@ -490,7 +498,7 @@ class BoundOccupancy:
         dec = net.decoder
         with torch.no_grad():
             self._planes = torch.cat([planes.get(n).to(dtype) for n in PLANE_AXES], 0)
-            self._columns = [axis for name in PLANE_AXES for axis in PLANE_AXES[name]]
+            self._columns = plane_columns(PLANE_AXES)
             self._fc_p = (dec.fc_p.bias.clone(), dec.fc_p.weight.t().contiguous())
             self._fc_c = (torch.cat([fc.bias for fc in dec.fc_c]),
                           torch.cat([fc.weight for fc in dec.fc_c]).t().contiguous())

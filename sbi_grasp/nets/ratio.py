@@ -56,6 +56,7 @@ from sbi_grasp.nets.convonet import (
     Planes,
     _to_scene_batch,
     normalize_coordinates,
+    plane_columns,
 )
 
 __all__ = [
@@ -302,7 +303,6 @@ class _Geometry(NamedTuple):
     """Where the windows of ``L`` grasps in ``Bp`` scenes lie (see :func:`_grasp_geometry`)."""
 
     orient: Tensor  # (Bp, L, 9) rotation matrices flattened, or (Bp, L, 2) unit yaw vectors
-    closing: Tensor  # (Bp, L, 2): the hand's closing axis projected onto xy
     centre: Tensor  # (n_planes, Bp, L, 2): window centres in grid units [-1, 1]
     grids: Tensor  # (n_planes * Bp, L, r * r, 2): the sample points of every window
 
@@ -320,24 +320,15 @@ def _grasp_geometry(cfg: RatioConfig, h3: Tensor) -> _Geometry:
         orient = o / o.norm(dim=-1, keepdim=True)
         closing = orient @ _YAW_CLOSING.to(o)
     uvw = normalize_coordinates(x, cfg.workspace_size, cfg.padding)
-    centre = 2.0 * uvw[..., _plane_columns(cfg.planes)] - 1.0  # (Bp, L, n_planes * 2)
+    centre = 2.0 * uvw[..., plane_columns(cfg.planes)] - 1.0  # (Bp, L, n_planes * 2)
     centre = centre.reshape(Bp, L, n_planes, 2).permute(2, 0, 1, 3)
-    offsets = _window_offsets(r, x.dtype, x.device) * _half_width(cfg)  # (r * r, 2)
+    half = cfg.crop_size / (cfg.workspace_size * (1.0 + cfg.padding))  # in grid units
+    offsets = _window_offsets(r, x.dtype, x.device) * half  # (r * r, 2)
     shifts = [offsets @ _xy_turn(closing).transpose(-1, -2)
               if name == "xy" and cfg.rotate_crop else offsets.expand(Bp, L, *offsets.shape)
               for name in cfg.planes]
     grids = (centre.unsqueeze(-2) + torch.stack(shifts)).flatten(0, 1)
-    return _Geometry(orient, closing, centre, grids)
-
-
-def _plane_columns(planes: Sequence[str]) -> list[int]:
-    """Columns of the plane coordinates ``u`` read by each plane, in order."""
-    return [axis for name in planes for axis in PLANE_AXES[name]]
-
-
-def _half_width(cfg: RatioConfig) -> float:
-    """Half the window side in grid units ([-1, 1] spans the padded workspace)."""
-    return cfg.crop_size / (cfg.workspace_size * (1.0 + cfg.padding))
+    return _Geometry(orient, centre, grids)
 
 
 def _xy_turn(closing: Tensor) -> Tensor:
@@ -625,7 +616,8 @@ class BoundRatios:
         ensembles: :class:`RatioEnsemble` s whose members share one :class:`RatioConfig`.
         planes: the encoded scene(s) (``Planes`` of batch ``B``).
         chunk_size: grasps per internal pass; the fused members' windows of 64 grasps stay in
-            cache (ranking 1800 candidates of 10 members: 0.175 s against 0.26 s with 512).
+            cache (ranking 1800 candidates with the shipped two-round 6-DoF model: 0.115 s
+            against 0.18 s with 512).
     """
 
     def __init__(self, ensembles: Sequence[RatioEnsemble], planes: Planes,
@@ -687,23 +679,20 @@ class BoundRatios:
         """Member log-ratios of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
         cfg = self.config
         P, n = len(cfg.planes), self._n
-        Bp, L, _ = h3.shape
-        N = Bp * L
-        geo = _grasp_geometry(cfg, h3)
+        inputs = self._first.prepare(self.planes, h3, None, validate=False, stacked=self._raw)
         # In-place ReLUs: no backward of the resampling, conv2d or baddbmm needs its output.
-        x = _sample_windows(self._projected, geo.grids, P, cfg.crop_resolution).relu_()
+        x = _sample_windows(self._projected, inputs.grids, P, cfg.crop_resolution).relu_()
         for weight, bias in self._convs:
             x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=P * n).relu_()
+        N = x.shape[0]
         local = x.reshape(N, P, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
-        psi = _psi(self._raw, geo.centre)
         s = 2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0
-        pos = 2.0 * h3[..., :3].reshape(N, 3) / cfg.workspace_size - 1.0
-        shared = torch.cat([psi, pos, geo.orient.reshape(N, -1), s], -1) @ self._w1_shared
+        shared = torch.cat([inputs.psi, inputs.grasp, s], -1) @ self._w1_shared  # (N, n * out)
         z = torch.baddbmm(self._b1, local, self._w1_local)
         z = z + shared.reshape(N, n, -1).transpose(0, 1)
         for weight, bias in self._layers:
             z = torch.baddbmm(bias, z.relu_(), weight)
-        return z.squeeze(-1).reshape(n, Bp, L)
+        return z.squeeze(-1).reshape(n, *inputs.shape)
 
     def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
                  validate: bool = True) -> Tensor:

@@ -199,6 +199,11 @@ def test_bound_ratios_gradient_off_the_sphere_and_for_vertical_closing(planes, c
     torch.testing.assert_close(out, ref.detach(), atol=1e-5, rtol=0)
     torch.testing.assert_close(g, g_ref, atol=1e-5, rtol=1e-4)
     assert g.abs().sum() > 0
+    # Both paths share the grasp geometry, so check it on its own: the orientation's length
+    # does not matter (its encoding is that of the unit vector).
+    unit = torch.cat([h[:, :3], h[:, 3:] / h[:, 3:].norm(dim=-1, keepdim=True)], -1).detach()
+    with torch.no_grad():
+        torch.testing.assert_close(bound(unit, S), out.detach(), atol=1e-5, rtol=0)
 
 
 def test_ensemble_refuses_mixed_configurations():
