@@ -1,11 +1,14 @@
-"""How well the planning-time collision check predicts the simulator's outcome.
+"""How well the planning-time collision checks predict the simulator's outcome.
 
 Packed scenes of the evaluation objects ($SBI_GRASP_OBJECTS test split, else the embedded set),
-a Dex-noise view, and grasps near the observed cloud (a cloud point + N(0, 1 cm), uniform
-orientation) — a hard mix for the check. Every grasp is also executed by the simulator; the
-table counts outcomes by prediction, and the time per 20 candidates is the planners' cost.
+a Dex-noise view, and two families of grasps: ``near-cloud`` (a cloud point + N(0, 1 cm),
+uniform orientation; a hard mix, mostly collisions) and ``map`` (the 20 ranked candidates of the
+6-DoF MAP planner, what the check sees in use; mostly successes). Every grasp is also executed
+by the simulator; the tables count outcomes by prediction of each check: the observed cloud
+alone, the occupancy network's completed shapes alone (the shipped 6-DoF model's network, or
+``--model-dir``), and both; the times are those of checking 20 candidates, a planner's list.
 
-    python benchmarks/bench_collision.py [--scenes 20] [--grasps 300]
+    python benchmarks/bench_collision.py [--scenes 20] [--grasps 300] [--scenario packed]
 """
 
 from __future__ import annotations
@@ -18,9 +21,26 @@ import numpy as np
 
 warnings.simplefilter("ignore")
 
+THRESHOLDS = (0.3, 0.5, 0.7, 0.9)
+
+
+class _Memo:
+    """The occupancy query of one scene, answering repeated queries from its last result."""
+
+    def __init__(self, query) -> None:
+        self.query, self.key, self.value = query, None, None
+
+    def __call__(self, cloud: np.ndarray, queries: np.ndarray) -> np.ndarray:
+        key = (queries.shape, hash(queries.tobytes()))
+        if key != self.key:
+            self.key, self.value = key, self.query(cloud, queries)
+        return self.value
+
 
 def main() -> None:
-    from sbi_grasp.collision import cloud_collisions, hand_boxes
+    from inference.models_store import load_trained
+    from inference.planner import MapPlanner
+    from sbi_grasp.collision import cloud_collisions, hand_boxes, occupancy_collisions
     from sbi_grasp.geometry import random_quat
     from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.assets import object_set
@@ -32,39 +52,84 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--grasps", type=int, default=300)
+    ap.add_argument("--scenario", choices=["packed", "pile"], default="packed")
+    ap.add_argument("--model-dir", default=None, help="run or model folder of the network")
     args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
     objects = object_set(None, "test")
+    trained = load_trained(args.model_dir, model="packed_6dof")
+    network = MapPlanner(trained.occupancy, trained.ratios, trained.model)
     intr = CameraIntrinsics()
     boxes = hand_boxes()
-    table = np.zeros((2, len(REASONS)), dtype=int)
-    times = []
+    checks = ["cloud"] + [f"occupancy >= {t}" for t in THRESHOLDS] + [
+        f"cloud + occupancy >= {t}" for t in THRESHOLDS]
+    families = ("near-cloud", "map")
+    table = {(f, c): np.zeros((2, len(REASONS)), dtype=int) for f in families for c in checks}
+    times = {"cloud": [], "occupancy": []}
     with World() as world:
         for i in range(args.scenes):
             rng = np.random.default_rng(10_000 + i)
             world.reset()
-            scene = build_scene(world, objects, rng, n_objects=5)
+            scene = build_scene(world, objects, rng, n_objects=5, scenario=args.scenario)
             sim = GraspSimulator(world)
             T = sample_viewpoint(rng)
             P = point_cloud(DexNoise().apply(render_depth(world, intr, T), rng), intr.K, T, rng)
             x = P[rng.integers(0, len(P), args.grasps)] + rng.normal(0, 0.01, (args.grasps, 3))
-            h = np.concatenate([np.clip(x, 0.001, 0.299), random_quat(args.grasps, rng)], 1)
-            hits = cloud_collisions(P, h, boxes)
+            near = np.concatenate([np.clip(x, 0.001, 0.299), random_quat(args.grasps, rng)], 1)
+            for family, h in (("near-cloud", near), ("map", network.plan(P, rng))):
+                flags = {"cloud": cloud_collisions(P, h, boxes)}
+                query = _Memo(network.occupancy_probability)
+                for t in THRESHOLDS:
+                    occ = occupancy_collisions(query, P, h, boxes, threshold=t)
+                    flags[f"occupancy >= {t}"] = occ
+                    flags[f"cloud + occupancy >= {t}"] = occ | flags["cloud"]
+                reasons = np.asarray(
+                    sim.execute(h, scene.object_ids, **scene.grasp_dynamics()).reason)
+                for name, hits in flags.items():
+                    for k in range(len(REASONS)):
+                        table[family, name][0, k] += int(((reasons == k) & ~hits).sum())
+                        table[family, name][1, k] += int(((reasons == k) & hits).sum())
             t0 = time.perf_counter()
-            cloud_collisions(P, h[:20], boxes)
-            times.append(time.perf_counter() - t0)
-            reasons = np.asarray(sim.execute(h, scene.object_ids, **scene.grasp_dynamics()).reason)
-            for k in range(len(REASONS)):
-                table[0, k] += int(((reasons == k) & ~hits).sum())
-                table[1, k] += int(((reasons == k) & hits).sum())
-    print(f"{args.scenes} scenes x {args.grasps} grasps; check of 20 candidates: "
-          f"{1e3 * np.median(times):.1f} ms median")
-    print(f"{'simulated outcome':<20} {'predicted free':>15} {'predicted collision':>20}")
-    for k, name in enumerate(REASONS):
-        print(f"{name:<20} {table[0, k]:>15} {table[1, k]:>20}")
+            cloud_collisions(P, near[:20], boxes)
+            times["cloud"].append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            occupancy_collisions(network.occupancy_probability, P, near[:20], boxes)
+            times["occupancy"].append(time.perf_counter() - t0)
+            print(f"scene {i + 1}/{args.scenes} done", flush=True)
+    print(f"{args.scenes} {args.scenario} scenes x {args.grasps} grasps; check of 20 candidates: "
+          f"cloud {1e3 * np.median(times['cloud']):.1f} ms, occupancy "
+          f"{1e3 * np.median(times['occupancy']):.0f} ms median (one thread)")
     coll = [REASONS.index("collision_pregrasp"), REASONS.index("collision_approach")]
-    caught = table[1, coll].sum() / max(1, table[:, coll].sum())
-    lost = table[1, REASONS.index("success")] / max(1, table[:, REASONS.index("success")].sum())
-    print(f"collisions caught {100 * caught:.1f} %, successes flagged {100 * lost:.1f} %")
+    ok = REASONS.index("success")
+    for family in families:
+        t = table[family, "cloud"]
+        n_coll, n_ok = t[:, coll].sum(), t[:, ok].sum()
+        print(f"\n{family} grasps: {t.sum()}, simulated {n_coll} collisions, {n_ok} successes")
+        print("| check | collisions caught | successes flagged | grasps flagged |")
+        print("| --- | --- | --- | --- |")
+        for name in checks:
+            t = table[family, name]
+            caught = t[1, coll].sum() / max(1, n_coll)
+            lost = t[1, ok] / max(1, n_ok)
+            print(f"| {name} | {100 * caught:.1f} % ({_wilson(t[1, coll].sum(), n_coll)}) "
+                  f"| {100 * lost:.1f} % ({_wilson(t[1, ok], n_ok)}) "
+                  f"| {100 * t[1].sum() / max(1, t.sum()):.1f} % |")
+        cloud, both = table[family, "cloud"], table[family, "cloud + occupancy >= 0.5"]
+        print("outcomes of the grasps each check lets through (cloud / cloud + occupancy >= 0.5):")
+        for k, name in enumerate(REASONS):
+            print(f"  {name:<20} {cloud[0, k]:>6} {both[0, k]:>6}")
+
+
+def _wilson(k: int, n: int, z: float = 1.96) -> str:
+    """95 % Wilson interval of k successes in n, in percent."""
+    if n == 0:
+        return "n/a"
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return f"{100 * (centre - half):.1f}–{100 * (centre + half):.1f}"
 
 
 if __name__ == "__main__":

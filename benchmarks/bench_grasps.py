@@ -137,6 +137,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--vgn-objects", action="store_true",
                         help=f"scene of VGN packed/train meshes from {VGN_OBJECTS}")
+    parser.add_argument("--hand", action="append", default=[], metavar="NAME=URDF",
+                        help="time this hand instead of the default ones (repeatable)")
     args = parser.parse_args()
     meshes = None
     if args.vgn_objects:
@@ -147,6 +149,8 @@ def main() -> None:
     hands = [("shipped box hand", None)]
     if VGN_HAND.is_file():
         hands.append(("VGN Panda hand", VGN_HAND))
+    if args.hand:
+        hands = [(spec.split("=", 1)[0], Path(spec.split("=", 1)[1])) for spec in args.hand]
     print("| hand | grasps | n | speed | cost | detail |")
     print("| --- | --- | --- | --- | --- | --- |")
     for name, path in hands:

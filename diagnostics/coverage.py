@@ -43,11 +43,14 @@ the standard error of the curve is at most :math:`\sqrt{c(1-c)/n}` (the Bernoull
 from __future__ import annotations
 
 import numpy as np
-import torch
 from scipy import stats
+
+from diagnostics.arrays import as_numpy
 
 __all__ = [
     "expected_coverage",
+    "coverage_contributions",
+    "bootstrap_coverage",
     "truth_credibility",
     "coverage_summary",
     "coverage_band",
@@ -58,21 +61,12 @@ __all__ = [
 DEFAULT_LEVELS = 101
 
 
-def _as_numpy(a, name: str) -> np.ndarray:
-    if isinstance(a, torch.Tensor):
-        a = a.detach().cpu().numpy()
-    try:
-        out = np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        kind = type(a).__name__
-        raise TypeError(f"{name} must be a numeric array or tensor, got {kind}") from err
-    return out
 
 
 def _counts(log_prob_truth, log_prob_samples) -> tuple[np.ndarray, np.ndarray, int]:
     """Validate inputs and count samples above (``k_gt``) and tied with (``k_eq``) the truth."""
-    lpt = _as_numpy(log_prob_truth, "log_prob_truth")
-    lps = _as_numpy(log_prob_samples, "log_prob_samples")
+    lpt = as_numpy(log_prob_truth, "log_prob_truth")
+    lps = as_numpy(log_prob_samples, "log_prob_samples")
     if lpt.ndim != 1 or lpt.shape[0] < 1:
         raise ValueError(f"log_prob_truth must have shape (n,) with n >= 1, got {lpt.shape}")
     if lps.ndim != 2 or lps.shape[1] < 1:
@@ -97,7 +91,7 @@ def _counts(log_prob_truth, log_prob_samples) -> tuple[np.ndarray, np.ndarray, i
 def _levels(levels) -> np.ndarray:
     if levels is None:
         return np.linspace(0.0, 1.0, DEFAULT_LEVELS)
-    lv = _as_numpy(levels, "levels")
+    lv = as_numpy(levels, "levels")
     if lv.ndim != 1 or lv.size < 1:
         raise ValueError(f"levels must be a non-empty 1-D array, got shape {lv.shape}")
     if not np.isfinite(lv).all() or (lv < 0).any() or (lv > 1).any():
@@ -126,10 +120,71 @@ def expected_coverage(log_prob_truth, log_prob_samples,
         ValueError: shapes that disagree, NaN or infinite log densities, levels outside [0, 1].
         TypeError: non-numeric inputs.
     """
+    lv, inside = coverage_contributions(log_prob_truth, log_prob_samples, levels)
+    return lv, inside.mean(0)
+
+
+def coverage_contributions(log_prob_truth, log_prob_samples,
+                           levels=None) -> tuple[np.ndarray, np.ndarray]:
+    """Each truth's term of the expected coverage curve (its mean over truths is the curve).
+
+    Same arguments as :func:`expected_coverage`; returns ``(levels (L,), terms (n, L))`` with
+    values in [0, 1], for intervals that resample truths or scenes
+    (:func:`bootstrap_coverage`).
+    """
     k_gt, k_eq, m = _counts(log_prob_truth, log_prob_samples)
     lv = _levels(levels)
     inside = ((m + 1) * lv[None, :] - k_gt[:, None]) / (k_eq[:, None] + 1.0)
-    return lv, np.clip(inside, 0.0, 1.0).mean(0)
+    return lv, np.clip(inside, 0.0, 1.0)
+
+
+def bootstrap_coverage(terms, groups, *, weighting: str = "truth", n_boot: int = 1000,
+                       confidence: float = 0.95,
+                       rng: np.random.Generator | None = None) -> dict[str, np.ndarray]:
+    """Coverage curve with a bootstrap interval over groups (scenes) of truths.
+
+    Truths of one scene share that scene's posterior samples, so they are not independent:
+    the interval resamples whole scenes with replacement.
+
+    Args:
+        terms: ``(n, L)`` from :func:`coverage_contributions`.
+        groups: ``(n,)`` scene label of each truth.
+        weighting: ``"truth"`` — every truth counts once, so a scene weighs as many truths as
+            it has (with all successful grasps as truths: scenes weighted by their success
+            rate, the expectation over successful grasps); ``"scene"`` — the mean over scenes of
+            each scene's own curve (every scene with a truth weighs the same).
+        n_boot: bootstrap replicates (``>= 1``).
+        confidence: two-sided level of the percentile interval.
+        rng: the random stream (default: seed 0).
+
+    Returns:
+        ``{"coverage": (L,), "low": (L,), "high": (L,), "scenes": S}``.
+    """
+    t = np.asarray(terms, dtype=np.float64)
+    g = np.asarray(groups)
+    if t.ndim != 2 or g.shape != (t.shape[0],) or t.shape[0] < 1:
+        raise ValueError(f"terms must be (n, L) and groups (n,) with n >= 1, got {t.shape} "
+                         f"and {g.shape}")
+    if weighting not in ("truth", "scene"):
+        raise ValueError(f"weighting must be 'truth' or 'scene', got {weighting!r}")
+    if n_boot < 1 or not 0 < confidence < 1:
+        raise ValueError(f"need n_boot >= 1 and 0 < confidence < 1, got {n_boot}, {confidence}")
+    rng = rng or np.random.default_rng(0)
+    labels, inverse = np.unique(g, return_inverse=True)
+    sums = np.zeros((len(labels), t.shape[1]))
+    np.add.at(sums, inverse, t)
+    counts = np.bincount(inverse, minlength=len(labels)).astype(np.float64)
+
+    def curve(idx):
+        if weighting == "truth":
+            return sums[idx].sum(0) / counts[idx].sum()
+        return (sums[idx] / counts[idx, None]).mean(0)
+
+    full = curve(np.arange(len(labels)))
+    reps = np.stack([curve(rng.integers(0, len(labels), len(labels))) for _ in range(n_boot)])
+    a = (1 - confidence) / 2
+    return {"coverage": full, "low": np.quantile(reps, a, axis=0),
+            "high": np.quantile(reps, 1 - a, axis=0), "scenes": len(labels)}
 
 
 def truth_credibility(log_prob_truth, log_prob_samples) -> np.ndarray:
@@ -168,7 +223,7 @@ def coverage_summary(levels, coverage) -> dict[str, float]:
         ValueError: mismatched shapes, unsorted levels, values outside [0, 1].
     """
     lv = _levels(levels)
-    cov = _as_numpy(coverage, "coverage")
+    cov = as_numpy(coverage, "coverage")
     if cov.shape != lv.shape:
         raise ValueError(f"coverage has shape {cov.shape}, levels {lv.shape}: they must match")
     if lv.size < 2 or (np.diff(lv) <= 0).any():
@@ -210,7 +265,7 @@ def coverage_band(coverage, n: int, confidence: float = 0.95) -> tuple[np.ndarra
         raise ValueError(f"n must be >= 1, got {n}")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
-    cov = _as_numpy(coverage, "coverage")
+    cov = as_numpy(coverage, "coverage")
     if not np.isfinite(cov).all() or (cov < 0).any() or (cov > 1).any():
         raise ValueError("coverage must be finite fractions in [0, 1]")
     k = cov * n

@@ -28,9 +28,9 @@ import arviz_base
 import arviz_stats
 import numpy as np
 import pandas as pd
-import torch
 from xarray import DataTree
 
+from diagnostics.arrays import as_numpy
 from diagnostics.sbc import ORIENTATION_STATISTICS, orientation_statistics
 
 __all__ = [
@@ -59,13 +59,6 @@ SAMPLE_STATS_NAMES: dict[str, str] = {
 _ORIENTATION_ATTR = "orientation_sites"
 
 
-def _as_numpy(a, name: str) -> np.ndarray:
-    if isinstance(a, torch.Tensor):
-        a = a.detach().cpu().numpy()
-    out = np.asarray(a)
-    if out.dtype == object or not (np.issubdtype(out.dtype, np.number) or out.dtype == bool):
-        raise TypeError(f"{name} must be a numeric array or tensor, got dtype {out.dtype}")
-    return out
 
 
 def _check_draws(arrays: Mapping[str, np.ndarray], group: str,
@@ -117,7 +110,7 @@ def to_datatree(posterior: Mapping[str, object],
         raise ValueError("posterior must be a non-empty dict of site name -> draws")
     if isinstance(orientation_sites, str):
         raise TypeError("orientation_sites must be a sequence of site names, e.g. ('q',)")
-    post = {str(k): _as_numpy(v, f"posterior '{k}'") for k, v in posterior.items()}
+    post = {str(k): as_numpy(v, f"posterior '{k}'", dtype=None) for k, v in posterior.items()}
     shape = _check_draws(post, "posterior", None)
 
     dims: dict[str, list[str]] = {}
@@ -148,7 +141,7 @@ def to_datatree(posterior: Mapping[str, object],
             target = SAMPLE_STATS_NAMES[key]
             if target in stats:
                 raise ValueError(f"sample statistic '{target}' given twice (as '{key}')")
-            a = _as_numpy(value, f"sample_stats '{key}'")
+            a = as_numpy(value, f"sample_stats '{key}'", dtype=None)
             if a.shape != shape:
                 raise ValueError(
                     f"sample_stats '{key}' must have shape (chains, draws) = {shape}, got "

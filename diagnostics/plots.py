@@ -24,10 +24,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-import torch
 from matplotlib.figure import Figure
 from scipy import stats
 
+from diagnostics.arrays import as_numpy
 from sbi_grasp.geometry import quat_to_matrix
 
 __all__ = [
@@ -48,13 +48,6 @@ def _count(n: int, noun: str) -> str:
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
-def _np(a, name: str) -> np.ndarray:
-    if isinstance(a, torch.Tensor):
-        a = a.detach().cpu().numpy()
-    try:
-        return np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise TypeError(f"{name} must be a numeric array, got {type(a).__name__}") from err
 
 
 # ------------------------------------------------------------------------------------ coverage
@@ -83,14 +76,14 @@ def _coverage_axes(ax, levels: np.ndarray, curves: Mapping[str, np.ndarray], n: 
 
 
 def _check_curves(levels, curves: Mapping[str, object], n: int) -> tuple[np.ndarray, dict]:
-    lv = _np(levels, "levels")
+    lv = as_numpy(levels, "levels")
     if lv.ndim != 1 or lv.size < 2:
         raise ValueError(f"levels must have shape (L,) with L >= 2, got {lv.shape}")
     if not curves:
         raise ValueError("curves must hold at least one coverage curve")
     out = {}
     for name, cov in curves.items():
-        c = _np(cov, f"curves['{name}']")
+        c = as_numpy(cov, f"curves['{name}']")
         if c.shape != lv.shape:
             raise ValueError(f"curves['{name}'] has shape {c.shape}, levels {lv.shape}")
         out[str(name)] = c
@@ -163,7 +156,7 @@ def plot_success_distribution(per_scene: Mapping[str, Sequence[float]], *,
         raise ValueError("per_scene must name at least one proposal")
     values = {}
     for name, v in per_scene.items():
-        a = _np(v, f"per_scene['{name}']").ravel()
+        a = as_numpy(v, f"per_scene['{name}']").ravel()
         if a.size == 0 or not np.isfinite(a).all() or (a < 0).any() or (a > 1).any():
             raise ValueError(f"per_scene['{name}'] must be a non-empty list of rates in [0, 1]")
         values[str(name)] = 100 * a
@@ -208,7 +201,7 @@ def approach_lonlat(q) -> tuple[np.ndarray, np.ndarray]:
         ``lat = arcsin(a_z) ∈ [-π/2, π/2]``; identical for ``q`` and ``-q``; top-down grasps
         have ``lat = -π/2``.
     """
-    qa = _np(q, "q")
+    qa = as_numpy(q, "q")
     if qa.ndim < 1 or qa.shape[-1] != 4:
         raise ValueError(f"q must have shape (*, 4), got {qa.shape}")
     qa = qa / np.linalg.norm(qa, axis=-1, keepdims=True)
@@ -217,7 +210,7 @@ def approach_lonlat(q) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_grasps(g, name: str) -> np.ndarray:
-    a = _np(g, name)
+    a = as_numpy(g, name)
     if a.ndim != 2 or a.shape[1] != 7 or len(a) == 0:
         raise ValueError(f"{name} must have shape (N, 7) with N >= 1, got {a.shape}")
     return a
@@ -240,11 +233,11 @@ def plot_scene_posterior(points, samples, map_grasp=None, *, max_grippers: int =
     """
     from sbi_grasp.demo import draw_grasps
 
-    pts = _np(points, "points")
+    pts = as_numpy(points, "points")
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must have shape (P, 3), got {pts.shape}")
     s = _check_grasps(samples, "samples")
-    mp = None if map_grasp is None else _check_grasps(np.reshape(_np(map_grasp, "map_grasp"),
+    mp = None if map_grasp is None else _check_grasps(np.reshape(as_numpy(map_grasp, "map_grasp"),
                                                                  (1, -1)), "map_grasp")
     fig = Figure(figsize=(13, 8.5), layout="constrained")
     grid = fig.add_gridspec(2, 3, height_ratios=[1.6, 1])

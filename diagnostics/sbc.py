@@ -41,6 +41,7 @@ import numpy as np
 import torch
 from scipy import stats
 
+from diagnostics.arrays import as_numpy
 from sbi_grasp.geometry import TOP_DOWN, quat_angle, quat_to_matrix
 
 __all__ = [
@@ -63,14 +64,6 @@ ORIENTATION_STATISTICS = (
 )
 
 
-def _as_numpy(a, name: str) -> np.ndarray:
-    if isinstance(a, torch.Tensor):
-        a = a.detach().cpu().numpy()
-    try:
-        return np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        kind = type(a).__name__
-        raise TypeError(f"{name} must be a numeric array or tensor, got {kind}") from err
 
 
 def orientation_statistics(q, *, atol: float = 1e-3):
@@ -88,11 +81,11 @@ def orientation_statistics(q, *, atol: float = 1e-3):
         ValueError: last dimension not 4, non-finite values or non-unit quaternions.
     """
     if not isinstance(q, torch.Tensor):
-        q = _as_numpy(q, "q")
+        q = as_numpy(q, "q")
     if q.ndim < 1 or q.shape[-1] != 4:
         raise ValueError(
             f"q must have shape (*, 4) (scalar-last quaternions), got {tuple(q.shape)}")
-    a = _as_numpy(q, "q")
+    a = as_numpy(q, "q")
     if not np.isfinite(a).all():
         raise ValueError("q contains NaN or infinite values")
     norm_err = np.abs(np.linalg.norm(a, axis=-1) - 1)
@@ -128,8 +121,8 @@ def sbc_ranks(truth, samples, *, rng: np.random.Generator | None = None) -> np.n
     Raises:
         ValueError: shapes that disagree, non-finite values, ties without ``rng``.
     """
-    t = _as_numpy(truth, "truth")
-    s = _as_numpy(samples, "samples")
+    t = as_numpy(truth, "truth")
+    s = as_numpy(samples, "samples")
     if t.ndim != 2:
         raise ValueError(f"truth must have shape (n, d), got {t.shape}")
     if s.ndim != 3 or s.shape[0] != t.shape[0] or s.shape[2] != t.shape[1] or s.shape[1] < 1:

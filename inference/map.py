@@ -8,27 +8,38 @@ and observed) plus the ``pyro.factor`` terms (the learned log-ratio).
 Procedure (paper Sec. IV: 20 best of 1800 prior draws, 100 steps):
 
 1. ``num_candidates`` candidates are drawn by running the model's sample statements forward
-   under a vectorising plate (factors are not sampled, they only weigh), or taken from the caller.
+   under a vectorising plate (factors are not sampled, they only weigh), or taken from the caller
+   (any proposal: the ranking below uses the exact objective).
 2. The log joint of all candidates is evaluated in one batched call; the ``top_k`` best are kept.
-3. ``num_steps`` of ``geoopt.optim.RiemannianAdam`` refine them together. Sphere sites are
-   ``geoopt.ManifoldParameter`` on ``geoopt.Sphere``: the Riemannian gradient is the projection
-   of eq. (15), :math:`\operatorname{grad} f(\xi) = (I - \xi\xi^\top)\nabla f(\xi)`, and the
-   update follows eq. (16), :math:`h_{k+1} = \operatorname{Exp}_{h_k}(-\alpha_k \operatorname{grad}
-   f(h_k))` (with Adam's moment estimates and geoopt's retraction). Real sites are plain
-   Euclidean parameters; sites on an interval or half-line are optimised in their own
-   coordinates and projected back into the support after every step (clamped to the bounds
-   moved inwards by :math:`10^{-6}` of the interval's width, so that half-open supports such as
-   ``Uniform``'s stay valid). The learning rate follows a cosine decay to zero over the steps.
+3. At most ``num_steps`` Riemannian Adam steps refine them together. On a sphere site the
+   Riemannian gradient is the projection of eq. (15), :math:`\operatorname{grad} f(\xi) = (I -
+   \xi\xi^\top)\nabla f(\xi)`, and the update follows eq. (16), :math:`h_{k+1} =
+   \operatorname{Exp}_{h_k}(-\alpha_k \operatorname{grad} f(h_k))`, with Adam's moment estimates
+   (the second moment of a sphere site is the squared norm of its Riemannian gradient), the
+   retraction :math:`\xi \mapsto (\xi + u)/\lVert \xi + u \rVert` and the first moment
+   transported by projection onto the new tangent space (geoopt's ``RiemannianAdam`` on
+   ``geoopt.Sphere``, written out here). Real sites are plain Euclidean Adam parameters; sites on
+   an interval or half-line are optimised in their own coordinates and projected back into the
+   support after every step (clamped to the bounds moved inwards by :math:`10^{-6}` of the
+   interval's width, so that half-open supports such as ``Uniform``'s stay valid). The learning
+   rate follows a cosine decay to zero over ``num_steps``. With ``patience``, the steps stop
+   early once no candidate's best value has risen by more than ``min_delta`` over the last
+   ``patience`` steps.
 4. Each candidate keeps the best point it visited (so the result is never worse than its start);
    candidates are returned sorted by log joint.
+
+The inner loop evaluates the log joint through a Pyro trace of the model, or through a
+caller's ``log_density`` (the same function written without Pyro's effect handlers, e.g.
+:meth:`inference.posterior.GraspPosterior.map`'s), which is checked against the trace at the
+kept candidates before it is used.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Mapping
 
-import geoopt
 import numpy as np
 import torch
 from pyro.distributions import constraints
@@ -36,9 +47,15 @@ from torch import Tensor
 
 from inference.hmc import SiteSpec, VectorisedModel
 
-__all__ = ["map_estimate"]
+__all__ = ["map_estimate", "NonFiniteGradientWarning"]
 
 _MARGIN = 1e-6
+_BETAS = (0.9, 0.999)
+_EPS = 1e-8
+
+
+class NonFiniteGradientWarning(RuntimeWarning):
+    """Some refinement steps met NaN or infinite gradient entries (they were set to zero)."""
 
 
 def _bounds(spec: SiteSpec) -> tuple[Tensor | float | None, Tensor | float | None]:
@@ -55,12 +72,6 @@ def _bounds(spec: SiteSpec) -> tuple[Tensor | float | None, Tensor | float | Non
     if upper is not None:
         return None, upper - _MARGIN * torch.as_tensor(upper).abs().clamp(min=1.0)
     return None, None
-
-
-def _project_(p: Tensor, bounds: tuple[Tensor | None, Tensor | None]) -> None:
-    if bounds[0] is not None or bounds[1] is not None:
-        with torch.no_grad():
-            p.clamp_(*bounds)
 
 
 def _nan_to_neginf(x: Tensor) -> Tensor:
@@ -112,6 +123,40 @@ def _check_candidates(candidates: Mapping[str, Tensor], specs: Mapping[str, Site
     return out
 
 
+class _SiteAdam:
+    """Adam on one site's ``(k, *shape)`` points: Euclidean, or Riemannian on the unit sphere.
+
+    The update is geoopt's ``RiemannianAdam`` (default betas and eps) on ``geoopt.Euclidean`` /
+    ``geoopt.Sphere``; ``bounds`` clamps the points after each step.
+    """
+
+    def __init__(self, point: Tensor, lr: float, sphere: bool, bounds=None) -> None:
+        self.point, self.lr, self.sphere, self.bounds = point, lr, sphere, bounds
+        self.m = torch.zeros_like(point)
+        self.v = torch.zeros_like(point[..., :1] if sphere else point)
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grad: Tensor, lr_scale: float) -> None:
+        b1, b2 = _BETAS
+        x = self.point
+        self.t += 1
+        if self.sphere:
+            grad = grad - (grad * x).sum(-1, keepdim=True) * x
+            self.v.mul_(b2).add_((grad * grad).sum(-1, keepdim=True), alpha=1 - b2)
+        else:
+            self.v.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+        self.m.mul_(b1).add_(grad, alpha=1 - b1)
+        denom = (self.v / (1 - b2 ** self.t)).sqrt_().add_(_EPS)
+        new = x - (self.lr * lr_scale / (1 - b1 ** self.t)) * self.m / denom
+        if self.sphere:
+            new = new / torch.linalg.vector_norm(new, dim=-1, keepdim=True)
+            self.m.sub_((self.m * new).sum(-1, keepdim=True) * new)
+        elif self.bounds is not None:
+            new = new.clamp(*self.bounds)
+        x.copy_(new)
+
+
 def map_estimate(
     model: Callable,
     *args,
@@ -124,6 +169,9 @@ def map_estimate(
     seed: int | None = None,
     max_plate_nesting: int | None = None,
     step_threads: int | None = 1,
+    patience: int | None = None,
+    min_delta: float = 1e-3,
+    log_density: Callable[[dict[str, Tensor]], Tensor] | None = None,
     **kwargs,
 ) -> dict:
     """Riemannian MAP of a Pyro model over its latent sites (eqs. 12-16).
@@ -134,39 +182,55 @@ def map_estimate(
         *args: model arguments.
         num_candidates: prior draws ranked by the log joint (ignored when ``candidates``).
         top_k: candidates refined by gradient ascent.
-        num_steps: RiemannianAdam steps.
+        num_steps: most Riemannian Adam steps (the cosine learning-rate decay spans them).
         lr: learning rate (site units per step for Euclidean sites, ~radians for sphere sites),
             one float or a dict site → float; decayed by a cosine schedule.
         candidates: optional starting candidates, site → ``(n, *shape)`` constrained values.
-        return_all: also return all refined candidates sorted best first, under ``"refined"``.
-        seed: seed of the prior draws (torch's global generator is forked, never advanced).
+        return_all: also return all refined candidates sorted best first, under ``"refined"``,
+            and the number of steps taken, under ``"steps"``.
+        seed: seed of the prior draws (torch's global generator is forked, never advanced);
+            ``None`` draws fresh ones.
         max_plate_nesting: the model's plate dims (guessed when None).
         step_threads: torch threads for the refinement steps (restored afterwards); ``None``
             keeps the caller's. The steps move ``top_k`` points, too few for threads to share
-            the work (measured: 2 threads 13 % slower per step than 1 on 2 cores), while the
-            prior draws and the ranking of all candidates run with the caller's threads (2
-            threads: 1.8x and 1.2x faster there).
+            the work, while the prior draws and the ranking of all candidates run with the
+            caller's threads.
+        patience: stop the steps once no candidate's best log joint has risen by more than
+            ``min_delta`` over this many steps; ``None`` always takes ``num_steps``.
+        min_delta: the rise (in nats) that counts as progress for ``patience``.
+        log_density: optional ``{site: (n, *shape)} → (n,)`` log joint used by the steps
+            instead of a Pyro trace; it must equal the model's log joint (checked at the kept
+            candidates: where it disagrees, a warning is given and the trace is used).
         **kwargs: model keyword arguments.
 
     Returns:
         ``{site: (*shape) value, ..., "log_prob": () log joint}`` of the best candidate; with
         ``return_all``, ``"refined"`` holds ``{site: (top_k, *shape), "log_prob": (top_k,)}``
-        sorted by decreasing log joint.
+        sorted by decreasing log joint and ``"steps"`` the steps taken.
+
+    Warns:
+        NonFiniteGradientWarning: when some gradient entries were NaN or infinite (they are
+            set to zero for that step; the count is given).
     """
     num_steps = _check_int("num_steps", num_steps, 0)
     top_k = _check_int("top_k", top_k, 1)
     if step_threads is not None:
         step_threads = _check_int("step_threads", step_threads, 1)
+    if patience is not None:
+        patience = _check_int("patience", patience, 1)
+    if not (isinstance(min_delta, int | float) and math.isfinite(min_delta) and min_delta >= 0):
+        raise ValueError(f"min_delta must be a finite number >= 0, got {min_delta!r}")
+    if log_density is not None and not callable(log_density):
+        raise TypeError(f"log_density must be callable, got {type(log_density).__name__}")
     vm = VectorisedModel(model, args, kwargs, max_plate_nesting)
-    seed_seq = np.random.SeedSequence(seed)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed_seq.generate_state(1)[0]))
-        specs = vm.sites
-        if candidates is None:
-            num_candidates = _check_int("num_candidates", num_candidates, 1)
+    specs = vm.sites
+    if candidates is None:
+        num_candidates = _check_int("num_candidates", num_candidates, 1)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(np.random.SeedSequence(seed).generate_state(1)[0]))
             values = vm.sample_prior(num_candidates)
-        else:
-            values = _check_candidates(candidates, specs)
+    else:
+        values = _check_candidates(candidates, specs)
     if isinstance(lr, Mapping):
         unknown = set(lr) - set(specs)
         if unknown:
@@ -184,64 +248,40 @@ def map_estimate(
         raise ValueError("the log joint is -inf or NaN at every candidate")
     k = min(top_k, lp.shape[0])
     top = torch.topk(lp, k).indices
-    start = {name: v[top] for name, v in values.items()}
-    best = {name: v.clone() for name, v in start.items()}
+    start = {name: v[top].clone() for name, v in values.items()}
     best_lp = lp[top].clone()
-
-    params: dict[str, Tensor] = {}
-    bounds = {}
-    for name, spec in specs.items():
-        if spec.kind == "sphere":
-            params[name] = geoopt.ManifoldParameter(start[name].clone(), manifold=geoopt.Sphere())
+    density = vm.log_joint
+    if log_density is not None and num_steps > 0:
+        with torch.no_grad():
+            fast = _nan_to_neginf(log_density(start))
+        same = (fast.shape == best_lp.shape
+                and bool(torch.isclose(fast, best_lp, rtol=1e-4, atol=1e-3).all()))
+        if same:
+            density = log_density
         else:
-            params[name] = torch.nn.Parameter(start[name].clone())
-            if spec.kind == "constrained":
-                bounds[name] = tuple(
-                    None if b is None else torch.as_tensor(b, dtype=start[name].dtype,
-                                                           device=start[name].device)
-                    for b in _bounds(spec))
+            warnings.warn("map_estimate: log_density disagrees with the model's log joint at "
+                          "the kept candidates; the steps use the model's trace", stacklevel=2)
+
+    optims = {}
+    for name, spec in specs.items():
+        b = None
+        if spec.kind == "constrained":
+            b = tuple(None if v is None else torch.as_tensor(v, dtype=start[name].dtype,
+                                                             device=start[name].device)
+                      for v in _bounds(spec))
+            b = None if b == (None, None) else b
+        optims[name] = _SiteAdam(start[name].clone(), lrs[name], spec.kind == "sphere", b)
     threads = torch.get_num_threads()
     if step_threads is not None:
         torch.set_num_threads(step_threads)
     try:
-        return _refine(vm, params, bounds, best, best_lp, lrs, num_steps, return_all)
+        best, best_lp, steps, bad = _refine(density, optims, start, best_lp, num_steps,
+                                            patience, min_delta)
     finally:
         torch.set_num_threads(threads)
-
-
-def _refine(vm: VectorisedModel, params: dict[str, Tensor], bounds: dict,
-            best: dict[str, Tensor], best_lp: Tensor, lrs: dict[str, float], num_steps: int,
-            return_all: bool) -> dict:
-    """Steps 3-4 of the procedure: RiemannianAdam from the kept candidates, best visit wins."""
-    if num_steps > 0:
-        optim = geoopt.optim.RiemannianAdam(
-            [{"params": [p], "lr": lrs[name]} for name, p in params.items()])
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(optim, T_max=num_steps)
-    for step in range(num_steps + 1):
-        # The last evaluation only records where the final step landed: no graph needed.
-        with torch.set_grad_enabled(step < num_steps):
-            cur = vm.log_joint(params)
-        cur_d = _nan_to_neginf(cur.detach())
-        better = cur_d > best_lp
-        if bool(better.any()):
-            for name, p in params.items():
-                mask = better.reshape((-1,) + (1,) * (p.dim() - 1))
-                best[name] = torch.where(mask, p.detach(), best[name])
-            best_lp = torch.where(better, cur_d, best_lp)
-        if step == num_steps:
-            break
-        finite = torch.isfinite(cur_d)
-        loss = -torch.where(finite, cur, cur.new_zeros(())).sum()
-        optim.zero_grad()
-        if loss.requires_grad:
-            loss.backward()
-        for p in params.values():
-            if p.grad is not None:
-                p.grad = torch.nan_to_num(p.grad, nan=0.0, posinf=0.0, neginf=0.0)
-        optim.step()
-        sched.step()
-        for name, b in bounds.items():
-            _project_(params[name], b)
+    if bad:
+        warnings.warn(f"map_estimate: {bad[0]} non-finite gradient entries in {bad[1]} of "
+                      f"{steps} steps were set to zero", NonFiniteGradientWarning, stacklevel=2)
 
     order = torch.argsort(best_lp, descending=True)
     ranked = {name: v[order].detach() for name, v in best.items()}
@@ -250,4 +290,63 @@ def _refine(vm: VectorisedModel, params: dict[str, Tensor], bounds: dict,
     out["log_prob"] = ranked_lp[0]
     if return_all:
         out["refined"] = {**ranked, "log_prob": ranked_lp}
+        out["steps"] = steps
     return out
+
+
+def _refine(density: Callable, optims: dict[str, _SiteAdam], best: dict[str, Tensor],
+            best_lp: Tensor, num_steps: int, patience: int | None, min_delta: float):
+    """Steps 3-4 of the procedure: Adam from the kept candidates, best visit wins."""
+    history = [best_lp]
+    bad_entries = bad_steps = 0
+    step = 0
+    while step < num_steps:
+        points = {name: o.point.requires_grad_(True) for name, o in optims.items()}
+        cur = density(points)
+        cur_d = _nan_to_neginf(cur.detach())
+        if step > 0:
+            # This evaluation is where the previous step landed.
+            best_lp = _keep_better(best, best_lp, points, cur_d)
+            history.append(best_lp)
+            if patience is not None and len(history) > patience and not bool(
+                    (best_lp - history[-1 - patience] > min_delta).any()):
+                break
+        finite = torch.isfinite(cur_d)
+        loss = -torch.where(finite, cur, cur.new_zeros(())).sum()
+        grads = (torch.autograd.grad(loss, list(points.values()), allow_unused=True)
+                 if loss.requires_grad else [None] * len(points))
+        for p in points.values():
+            p.requires_grad_(False)
+        scale = 0.5 * (1 + math.cos(math.pi * step / num_steps))
+        nonfinite = 0
+        for o, g in zip(optims.values(), grads, strict=True):
+            if g is None:
+                continue
+            ok = torch.isfinite(g)
+            if not bool(ok.all()):
+                nonfinite += int((~ok).sum())
+                g = torch.where(ok, g, torch.zeros_like(g))
+            o.step(g, scale)
+        if nonfinite:
+            bad_entries += nonfinite
+            bad_steps += 1
+        step += 1
+    else:
+        if num_steps > 0:
+            # The last evaluation only records where the final step landed: no graph needed.
+            with torch.no_grad():
+                points = {name: o.point for name, o in optims.items()}
+                cur_d = _nan_to_neginf(density(points))
+            best_lp = _keep_better(best, best_lp, points, cur_d)
+    return best, best_lp, step, (bad_entries, bad_steps) if bad_entries else None
+
+
+def _keep_better(best: dict[str, Tensor], best_lp: Tensor, points: dict[str, Tensor],
+                 cur: Tensor) -> Tensor:
+    better = cur > best_lp
+    if bool(better.any()):
+        for name, p in points.items():
+            mask = better.reshape((-1,) + (1,) * (p.dim() - 1))
+            best[name] = torch.where(mask, p.detach(), best[name])
+        return torch.where(better, cur, best_lp)
+    return best_lp

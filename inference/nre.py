@@ -44,8 +44,8 @@ from sbi_grasp.nets.ratio import (
     RatioConfig,
     RatioEnsemble,
     RatioEstimator,
-    check_grasps,
     check_outcomes,
+    check_ratio_grasps,
 )
 
 __all__ = [
@@ -129,7 +129,7 @@ def _check_data(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
     check_points(points, cfg.workspace_size)
     if points.ndim != 3:
         raise ValueError(f"points must have shape (S, N, 3); got {tuple(points.shape)}")
-    check_grasps(grasps, cfg.dof, cfg.workspace_size)
+    check_ratio_grasps(grasps, cfg.dof, cfg.workspace_size)
     if grasps.ndim != 3 or grasps.shape[0] != points.shape[0]:
         raise ValueError(f"grasps must have shape (S={points.shape[0]}, M, {cfg.grasp_dim}); "
                          f"got {tuple(grasps.shape)}")

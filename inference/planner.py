@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from inference.posterior import GraspPosterior, sites_to_grasps
-from sbi_grasp.geometry import Workspace, random_quat
+from sbi_grasp.data.proposals import uniform_positions
+from sbi_grasp.geometry import random_quat
 
 __all__ = ["MapPlanner", "PosteriorSamplePlanner", "BestOfProposalPlanner", "HeuristicPlanner"]
 
@@ -33,7 +34,25 @@ class _PosteriorPlanner:
         self.last: dict = {}
 
     def posterior(self, points: np.ndarray) -> GraspPosterior:
-        return GraspPosterior(points, self.occupancy, self.ratios, model=self.model)
+        post = GraspPosterior(points, self.occupancy, self.ratios, model=self.model)
+        self._encoded = (np.array(points, dtype=np.float32), post)
+        return post
+
+    def occupancy_probability(self, points: np.ndarray, queries: np.ndarray) -> np.ndarray:
+        """Occupancy probabilities ``(Q,)`` at ``queries: (Q, 3)`` (F_S) of the scene seen as
+        ``points``: the query :class:`sbi_grasp.collision.CollisionCheckedPlanner` takes. The
+        scene encoded by the last :meth:`posterior` is reused when ``points`` are the same."""
+        cloud = np.asarray(points, dtype=np.float32)
+        cached = getattr(self, "_encoded", None)
+        if cached is not None and np.array_equal(cached[0], cloud):
+            post = cached[1]
+        else:
+            post = self.posterior(cloud)
+        q = torch.as_tensor(np.asarray(queries), dtype=torch.float32, device=post.device)
+        with torch.no_grad():
+            out = [torch.sigmoid(post.context.occupancy_logits(chunk))
+                   for chunk in q.split(65536)]
+        return torch.cat(out).cpu().double().numpy() if out else np.zeros(0)
 
 
 class MapPlanner(_PosteriorPlanner):
@@ -74,7 +93,9 @@ class PosteriorSamplePlanner(_PosteriorPlanner):
 
 
 class BestOfProposalPlanner(_PosteriorPlanner):
-    """Candidates from ``proposal`` (``uniform`` or ``p0``) ranked by the posterior density."""
+    """Candidates from ``proposal`` ranked by the posterior density: ``p0`` (the model's prior) or
+    ``uniform`` (positions above the table and orientations uniform, as
+    :func:`sbi_grasp.data.proposals.uniform_positions` and the data's uniform proposal)."""
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
                  proposal: str = "p0", num_candidates: int = 1800, top_k: int = 20,
@@ -91,8 +112,7 @@ class BestOfProposalPlanner(_PosteriorPlanner):
         if self.proposal == "p0":
             sites = post.sample_prior(n, seed=int(rng.integers(2**31 - 1)))
         else:
-            ws = Workspace()
-            x = torch.as_tensor(rng.uniform(0, ws.size, (n, 3)), dtype=torch.float32)
+            x = torch.as_tensor(uniform_positions(n, rng), dtype=torch.float32)
             if post.dof == 6:
                 q = torch.as_tensor(random_quat(n, rng), dtype=torch.float32)
             else:

@@ -70,6 +70,7 @@ class SNREConfig:
     scenes_per_shard: int = 4
     workers: int = 1
     ray_address: str | None = None
+    scenario: str = "packed"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -188,7 +189,8 @@ def _simulate(config: SNREConfig, out: Path, *, scenes: int, grasps: int, propos
     sim_cfg = SimulationConfig(scenes=scenes, grasps_per_scene=grasps, seed=seed,
                                objects=config.objects, split=split, n_objects=config.n_objects,
                                scenes_per_shard=config.scenes_per_shard,
-                               proposal=getattr(proposal, "name", "custom"))
+                               proposal=getattr(proposal, "name", "custom"),
+                               scenario=config.scenario)
     return simulate(sim_cfg, out, proposal=proposal, progress=progress,
                     executor=executor_from_options(config.workers, config.ray_address))
 
@@ -233,6 +235,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     cfg_path = root / "config.json"
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
+        stored.setdefault("scenario", "packed")  # a run recorded without it is packed
         if stored != json.loads(json.dumps(config.to_dict())):
             diffs = sorted(k for k in stored if stored[k] != config.to_dict().get(k))
             raise ValueError(f"{root} holds a run with another configuration (differs in "

@@ -5,8 +5,6 @@ prior puts the approach axis von Mises–Fisher (κ = 12) around straight down, 
 uniform on S³. About 74 % of its approach axes lie within 30° of vertical; side grasps keep a
 non-zero prior density. The posterior is relative to this prior.
 
-The rest of this docstring is the original one.
-
     z ──► P ──► o ◄── x        h = (x, q) ∈ R³ × S³
     │     │           │
     └─────┴──► S ◄────┘ (and q)

@@ -7,6 +7,10 @@ Position priors (x ∈ R³, F_S):
   ``sample`` is exact rejection sampling (uniform proposals accepted with probability
   σ(logit) ≤ 1), so round-0 samples need no Markov chain.
 * :func:`uniform_position` — U(workspace), the uninformed alternative.
+* :class:`GridProposal` — not a prior but a proposal close to :class:`OccupancyPrior` with an
+  exact density: piecewise constant on a grid of cells, each weighted by the occupancy
+  probability at its centre. Drawing from it costs one network pass over the cell centres, not
+  a rejection loop; a planner ranks such draws by the exact posterior density.
 
 Orientation priors (q ∈ S³ scalar-last, or u ∈ S¹ for top-down grasps):
 
@@ -29,16 +33,16 @@ from pyro.distributions.torch_distribution import TorchDistribution
 from models.sphere import UniformSphere, VonMisesFisher
 from sbi_grasp.geometry import TOP_DOWN, Workspace, matrix_to_quat
 
-__all__ = ["OccupancyPrior", "uniform_position", "uniform_orientation", "top_down_orientation",
-           "TopDownApproach", "top_down_approach", "UniformSphere", "VonMisesFisher"]
+__all__ = ["OccupancyPrior", "GridProposal", "uniform_position", "uniform_orientation",
+           "top_down_orientation", "TopDownApproach", "top_down_approach", "UniformSphere",
+           "VonMisesFisher"]
 
 
 #: Uniform proposals allowed however few samples are asked for (a scene whose objects fill
 #: 1e-5 of the workspace still yields a sample), and the largest batch evaluated at once.
 _MIN_PROPOSAL_BUDGET = 4_000_000
 _MAX_CHUNK = 1 << 18
-#: Proposals per network call: the decoder's activations then stay in cache (measured 1.7x
-#: faster per point than 57,600 at once on one core).
+#: Proposals per network call: the decoder's activations then stay in cache (BENCHMARKS.md).
 _EVAL_CHUNK = 8192
 
 
@@ -116,6 +120,64 @@ class OccupancyPrior(TorchDistribution):
                 rate = total / proposals
                 chunk = int(min(max(256, 1.2 * (n - total) / rate), _MAX_CHUNK))
         return torch.cat(accepted)[:n].reshape(shape + (3,))
+
+
+class GridProposal:
+    """A piecewise-constant density on the workspace that follows the occupancy prior.
+
+    The workspace is cut into ``resolution³`` cubic cells; cell c has probability
+
+        w_c = (1 − floor) · σ(f(centre_c)) / Σ_c' σ(f(centre_c')) + floor / resolution³
+
+    and the density is ``w_c / cell volume`` inside it, so :meth:`log_prob` is exact and every
+    point of the workspace has positive density (``floor`` of the mass is spread uniformly).
+    Draws are exact draws of this density (a cell by its weight, then a uniform point in it).
+
+    Args:
+        logit_fn: occupancy logits of points ``(N, 3) → (N,)`` (as for :class:`OccupancyPrior`).
+        workspace: the workspace box.
+        resolution: cells per axis.
+        floor: the fraction of the mass spread uniformly over the workspace, in [0, 1].
+    """
+
+    def __init__(self, logit_fn, workspace: Workspace | None = None, resolution: int = 24,
+                 floor: float = 0.02) -> None:
+        if isinstance(resolution, bool) or not isinstance(resolution, int) or resolution < 1:
+            raise ValueError(f"resolution must be an int >= 1, got {resolution!r}")
+        if not 0 <= floor <= 1:
+            raise ValueError(f"floor must be in [0, 1], got {floor!r}")
+        self.workspace = workspace or Workspace()
+        self.resolution, self.floor = resolution, float(floor)
+        self.cell = self.workspace.size / resolution
+        device = torch.get_default_device()
+        centres = (torch.arange(resolution, device=device, dtype=torch.float32) + 0.5) * self.cell
+        grid = torch.stack(torch.meshgrid(centres, centres, centres, indexing="ij"), -1)
+        grid = grid.reshape(-1, 3)
+        with torch.no_grad():
+            logits = torch.cat([logit_fn(grid[i:i + _EVAL_CHUNK])
+                                for i in range(0, len(grid), _EVAL_CHUNK)])
+        occ = torch.sigmoid(logits.float())
+        #: The largest occupancy probability at a cell centre.
+        self.max_occupancy = float(occ.max())
+        total = occ.sum()
+        shape = occ / total if float(total) > 0 else torch.full_like(occ, 1.0 / len(occ))
+        self.probs = (1 - self.floor) * shape + self.floor / len(occ)
+        self._log_density = torch.log(self.probs) - 3 * math.log(self.cell)
+
+    def sample(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        """``n`` draws ``(n, 3)``."""
+        r = self.resolution
+        cells = torch.multinomial(self.probs, n, replacement=True, generator=generator)
+        ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], -1)
+        u = torch.rand(n, 3, generator=generator, device=self.probs.device)
+        return ((ijk + u) * self.cell).clamp(0.0, self.workspace.size * (1 - 1e-7))
+
+    def log_prob(self, x: torch.Tensor) -> torch.Tensor:
+        """Log density at ``x (*, 3)`` (−inf outside the workspace)."""
+        r = self.resolution
+        ijk = torch.floor(x / self.cell).long().clamp(0, r - 1)
+        lp = self._log_density[(ijk[..., 0] * r + ijk[..., 1]) * r + ijk[..., 2]]
+        return torch.where(self.workspace.contains(x), lp, torch.full_like(lp, -math.inf))
 
 
 def uniform_position(workspace: Workspace | None = None) -> TorchDistribution:

@@ -8,9 +8,45 @@ import click
 
 __all__ = ["main"]
 
+_DEBUG = "sbi_grasp.debug"
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+
+def _one_line(err: BaseException) -> str:
+    """An exception as one line: its message, named by its type unless the type is generic."""
+    message = " ".join(str(err).split())
+    if isinstance(err, KeyError | IndexError | AttributeError | NameError) or not message:
+        message = f"{type(err).__name__}: {message}".rstrip(": ")
+    if not isinstance(err, ValueError | OSError | ImportError | RuntimeError):
+        message += " (rerun with --debug for the traceback)"
+    return message
+
+
+class _Commands(click.Group):
+    """A command group whose every command's error ends the process with one line on stderr,
+    ``Error: <problem>``, and exit status 1; ``--debug`` (or ``SBI_GRASP_DEBUG=1``) lets the
+    exception and its traceback through instead."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (click.ClickException, click.exceptions.Exit, click.Abort):
+            raise
+        except Exception as err:
+            if ctx.meta.get(_DEBUG):
+                raise
+            raise click.ClickException(_one_line(err)) from err
+
+
+def _set_debug(ctx: click.Context, _param: click.Parameter, value: bool) -> None:
+    ctx.meta[_DEBUG] = bool(value)
+
+
+@click.group(cls=_Commands, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_name="sbi-grasp")
+@click.option("--debug", is_flag=True, envvar="SBI_GRASP_DEBUG", expose_value=False,
+              is_eager=True, callback=_set_debug,
+              help="show the full traceback of an error (also: SBI_GRASP_DEBUG=1); without "
+                   "it an error is one line, 'Error: <problem>'")
 @click.option("--threads", type=click.IntRange(min=1), default=1, show_default=True,
               envvar="SBI_GRASP_THREADS",
               help="torch threads of this process: the MAP's prior draws and ranking use "
@@ -24,31 +60,41 @@ def main(threads: int) -> None:
 
 
 @main.command()
-@click.option("--scenes", type=click.IntRange(min=1), default=8, show_default=True)
-@click.option("--grasps-per-scene", type=click.IntRange(min=1), default=100, show_default=True)
+@click.option("--scenes", type=click.IntRange(min=1), default=8, show_default=True,
+              help="packed scenes to build, observe and grasp")
+@click.option("--grasps-per-scene", type=click.IntRange(min=1), default=100, show_default=True,
+              help="grasps drawn from the proposal and executed on each settled scene")
 @click.option("--proposal", type=click.Choice(["uniform", "topdown"]), default="uniform",
               show_default=True, help="where the grasps come from")
-@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="dataset folder: dataset.json and HDF5 shards (rerun to resume)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
-              help="local processes (each keeps its own pybullet world)")
+              help="local processes (each keeps its own pybullet world); with --ray-address, "
+                   "the number of Ray actors")
 @click.option("--ray-address", default=None,
               help="run on a Ray cluster at this address ('auto', 'local', or host:port)")
-@click.option("--seed", type=int, default=0, show_default=True, help="root seed")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="root seed; scene i draws from SeedSequence(seed, spawn_key=(i,))")
 @click.option("--objects", default=None,
               help="folder of object URDFs (default: $SBI_GRASP_OBJECTS, else the embedded set)")
-@click.option("--split", type=click.Choice(["train", "test"]), default="train", show_default=True)
+@click.option("--split", type=click.Choice(["train", "test"]), default="train", show_default=True,
+              help="which part of the object set scenes draw from (its train/ or test/ folder)")
 @click.option("--n-objects", type=click.IntRange(min=1), default=None,
               help="fixed object count (default N ~ Pois(4) + 1)")
-@click.option("--scenes-per-shard", type=click.IntRange(min=1), default=4, show_default=True)
+@click.option("--scenes-per-shard", type=click.IntRange(min=1), default=4, show_default=True,
+              help="scenes in each shard file, the unit of resumption and of parallel work")
 @click.option("--depth-noise", type=click.Choice(["dex", "none"]), default="dex",
-              show_default=True)
+              show_default=True,
+              help="depth camera noise: 'dex' (global scale and local additive noise) or none")
 @click.option("--occupancy-uniform", type=click.IntRange(min=0), default=2048, show_default=True,
               help="uniform occupancy queries per scene")
 @click.option("--occupancy-surface", type=click.IntRange(min=0), default=2048, show_default=True,
               help="near-surface occupancy queries per scene")
+@click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
+              show_default=True, help="scene layout: packed upright objects or a dropped pile")
 def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed, objects, split,
              n_objects, scenes_per_shard, depth_noise, occupancy_uniform,
-             occupancy_surface) -> None:
+             occupancy_surface, scenario) -> None:
     """Simulate a grasp dataset (resumable: rerun the same command to finish a killed run)."""
     from sbi_grasp.data.executors import executor_from_options
     from sbi_grasp.data.generate import SimulationConfig
@@ -58,28 +104,35 @@ def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed
         scenes=scenes, grasps_per_scene=grasps_per_scene, proposal=proposal, seed=seed,
         objects=objects, split=split, n_objects=n_objects, scenes_per_shard=scenes_per_shard,
         depth_noise=depth_noise, occupancy_uniform=occupancy_uniform,
-        occupancy_surface=occupancy_surface)
+        occupancy_surface=occupancy_surface, scenario=scenario)
     root = run(config, out, executor=executor_from_options(workers, ray_address))
     click.echo(f"dataset written to {root}")
 
 
 @main.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("out/demo"),
-              show_default=True)
-@click.option("--seed", type=int, default=0, show_default=True)
+              show_default=True, help="folder of the picture, scene.png")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="seed of the scene, the viewpoint, the noise and the planner")
 @click.option("--objects", default=None, help="folder of object URDFs (default: embedded set)")
-@click.option("--gui", is_flag=True, help="open the pybullet GUI")
+@click.option("--gui", is_flag=True, help="open the pybullet GUI (needs a display)")
+@click.option("--save-view", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="also write the noisy depth image (depth.npy in metres, depth.png in mm), "
+                   "the intrinsics and the camera pose to this folder, as `plan --depth` reads "
+                   "them")
 @click.option("--planner", type=click.Choice(["model", "heuristic"]), default="model",
               show_default=True,
               help="the MAP of the shipped 6-DoF model (approach prior), or the heuristic")
 @click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="a run directory or model folder instead of the shipped model")
-def demo(out, seed, objects, gui, planner, model_dir) -> None:
+def demo(out, seed, objects, gui, save_view, planner, model_dir) -> None:
     """Sample a packed scene, plan with the trained model, execute, and draw it all."""
-    from sbi_grasp.demo import run_demo
+    from sbi_grasp.demo import check_display, run_demo
 
+    if gui:
+        check_display()
     if planner == "heuristic":
-        click.echo(run_demo(out, seed=seed, objects=objects, gui=gui))
+        click.echo(run_demo(out, seed=seed, objects=objects, gui=gui, save_view=save_view))
         return
     from inference.models_store import load_trained
     from inference.posterior import sites_to_grasps
@@ -99,30 +152,42 @@ def demo(out, seed, objects, gui, planner, model_dir) -> None:
 
     click.echo(run_demo(out, seed=seed, objects=objects, gui=gui, planner=plan, max_grasps=1,
                         planner_name=f"MAP of the 6-DoF model {trained.model}",
-                        posterior_samples=samples))
+                        posterior_samples=samples, save_view=save_view))
 
 
 @main.command()
 @click.option("--preset", type=click.Choice(["smoke", "default", "paper"]), default="default",
-              show_default=True)
-@click.option("--rounds", type=click.IntRange(min=0), default=2, show_default=True)
+              show_default=True,
+              help="sizes of the job: smoke (minutes, tests), default (one workstation), paper "
+                   "(a cluster)")
+@click.option("--rounds", type=click.IntRange(min=0), default=2, show_default=True,
+              help="SNRE rounds, one ratio ensemble each; 0 trains the occupancy network only "
+                   "(the prior p_0) and measures uniform and p_0 on held-out scenes; a later "
+                   "run with more rounds in the same --run-dir adds them")
 @click.option("--run-dir", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="run directory (rerun the same command to resume)")
 @click.option("--model", default="packed_6dof", show_default=True,
               help="model file in models/ (packed_6dof, topdown_4dof, or your fork)")
-@click.option("--objects", default=None, help="folder of object URDFs")
-@click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--workers", type=click.IntRange(min=1), default=None)
-@click.option("--ray-address", default=None)
+@click.option("--objects", default=None,
+              help="folder of object URDFs (default: $SBI_GRASP_OBJECTS, else the embedded set)")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="root seed of every dataset and network of the run")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="processes simulating the datasets (default: the preset's)")
+@click.option("--ray-address", default=None,
+              help="simulate the datasets on a Ray cluster at this address ('auto', 'local', "
+                   "or host:port)")
 @click.option("--occupancy-from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="reuse a trained occupancy network checkpoint instead of training one")
+@click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
+              show_default=True, help="scene layout of the simulated training data")
 def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address,
-          occupancy_from) -> None:
+          occupancy_from, scenario) -> None:
     """Train the occupancy network and SNRE rounds (inference.run_snre)."""
     from inference.snre import run_snre
 
     overrides = {"model": model, "objects": objects, "seed": seed,
-                 "occupancy_from": occupancy_from}
+                 "occupancy_from": occupancy_from, "scenario": scenario}
     if workers is not None:
         overrides["workers"] = workers
     if ray_address is not None:
@@ -130,35 +195,99 @@ def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address,
     result = run_snre(rounds=rounds, preset=preset, run_dir=run_dir, **overrides)
     for name, gsr in result.table_ii.items():
         click.echo(f"GSR of {name:>8}: {gsr:6.2f} %")
+    if rounds == 0:
+        click.echo("no SNRE round: the run holds the occupancy network, and plans with the "
+                   "prior p_0; rerun with --rounds N to add ratio rounds")
     click.echo(f"run written to {result.run_dir}")
 
 
+def _numbers(count: int, names: str):
+    """A click callback parsing ``count`` comma-separated numbers (``names`` for messages)."""
+    def parse(_ctx, param, value):
+        if value is None:
+            return None
+        try:
+            out = tuple(float(v) for v in value.replace(" ", "").split(","))
+        except ValueError:
+            out = ()
+        if len(out) != count:
+            raise click.BadParameter(f"expected {count} comma-separated numbers {names}, got "
+                                     f"{value!r}", param=param)
+        return out
+    return parse
+
+
 @main.command()
-@click.argument("points_file", type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.argument("points_file", required=False,
+                type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--depth", "depth_file", type=click.Path(exists=True, dir_okay=False,
+                                                        path_type=Path), default=None,
+              help="plan from a depth image instead of a cloud: .npy in metres or 16-bit PNG "
+                   "in millimetres, 0 where there is no reading; needs --intrinsics and "
+                   "--camera-pose")
+@click.option("--intrinsics", metavar="FX,FY,CX,CY", default=None,
+              callback=_numbers(4, "fx,fy,cx,cy"),
+              help="pinhole intrinsics of the depth image, in pixels (with --depth)")
+@click.option("--camera-pose", metavar="X,Y,Z,QX,QY,QZ,QW", default=None,
+              callback=_numbers(7, "x,y,z,qx,qy,qz,qw"),
+              help="the camera in the workspace frame (metres, scalar-last quaternion; "
+                   "OpenCV axes: x right, y down, z along the view) (with --depth)")
 @click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="run directory or shipped model folder (default: the shipped 6-DoF model)")
 @click.option("--samples", type=click.IntRange(min=0), default=256, show_default=True,
               help="posterior samples to draw (0: MAP only)")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="write the MAP grasp and samples to this .npz file")
-@click.option("--seed", type=int, default=0, show_default=True)
-def plan(points_file, model_dir, samples, out, seed) -> None:
-    """Plan a grasp for a point cloud (.npy of shape (N, 3) in the workspace frame)."""
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="seed of the cloud's resampling, the MAP and the sampler")
+def plan(points_file, depth_file, intrinsics, camera_pose, model_dir, samples, out,
+         seed) -> None:
+    """Plan a grasp for a point cloud or a depth image.
+
+    POINTS_FILE is a .npy array of shape (N, 3) in the workspace frame F_S (metres; origin at
+    a corner of the 0.3 m workspace cube, table top at z = 0.05). Points outside the cube and
+    on the table are dropped and the rest resampled to 2,048. With --depth, the package's
+    perception makes that cloud from the image (depth-scale correction on the table, table
+    removal, 2,048 points). `sbi-grasp demo --save-view DIR` writes an example of each.
+    """
     import time
 
     import numpy as np
 
     from inference.models_store import load_trained
+    from sbi_grasp.geometry import Workspace
+    from sbi_grasp.perception import cloud_from_depth, prepare_cloud, read_cloud, read_depth
 
-    points = np.load(points_file)
+    rng = np.random.default_rng(seed)
+    if depth_file is not None:
+        if points_file is not None:
+            raise click.UsageError("give a point cloud file or --depth, not both")
+        missing = [n for n, v in (("--intrinsics", intrinsics), ("--camera-pose", camera_pose))
+                   if v is None]
+        if missing:
+            raise click.UsageError(f"--depth needs {' and '.join(missing)}")
+        points = cloud_from_depth(read_depth(depth_file), intrinsics, camera_pose, rng=rng)
+    elif points_file is None:
+        raise click.UsageError("give a point cloud file (POINTS_FILE) or --depth")
+    else:
+        if intrinsics is not None or camera_pose is not None:
+            raise click.UsageError("--intrinsics and --camera-pose go with --depth")
+        points = prepare_cloud(read_cloud(points_file), rng)
     trained = load_trained(model_dir)
     t0 = time.perf_counter()
     post = trained.posterior(points)
     res = post.map(seed=seed, return_all=True)
     t_map = time.perf_counter() - t0
-    click.echo("MAP grasp (x, q): " + " ".join(f"{v:.4f}" for v in res["grasp"].tolist()))
-    click.echo(f"log posterior {float(res['log_prob']):.3f}; planning time {t_map:.3f} s")
-    arrays = {"grasp": res["grasp"].numpy(), "ranked": res["grasps"].numpy(),
+    table = Workspace().table_height
+    ranked, log_probs = res["grasps"], res["log_probs"]
+    above = ranked[:, 2] >= table
+    if not bool(above.any()):
+        raise click.ClickException(f"every refined MAP candidate lies below the table top "
+                                   f"(z < {table} m): no grasp to return")
+    ranked, log_probs = ranked[above], log_probs[above]
+    click.echo("MAP grasp (x, q): " + " ".join(f"{v:.4f}" for v in ranked[0].tolist()))
+    click.echo(f"log posterior {float(log_probs[0]):.3f}; planning time {t_map:.3f} s")
+    arrays = {"grasp": ranked[0].numpy(), "ranked": ranked.numpy(), "points": points,
               "plan_seconds": np.array(t_map)}
     if samples:
         chains = min(32, samples)
@@ -166,8 +295,12 @@ def plan(points_file, model_dir, samples, out, seed) -> None:
         sites = post.sample(draws, num_chains=chains, warmup_steps=60, seed=seed)
         from inference.posterior import sites_to_grasps
 
-        arrays["samples"] = sites_to_grasps(sites["x"], sites["q"])[:samples].numpy()
-        click.echo(f"{len(arrays['samples'])} posterior samples drawn")
+        drawn = sites_to_grasps(sites["x"], sites["q"])[:samples].numpy()
+        keep = drawn[:, 2] >= table
+        arrays["samples"] = drawn[keep]
+        below = int((~keep).sum())
+        click.echo(f"{int(keep.sum())} posterior samples drawn"
+                   + (f" ({below} below the table top left out)" if below else ""))
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         tmp = out.with_name(out.name + ".tmp.npz")
@@ -176,12 +309,14 @@ def plan(points_file, model_dir, samples, out, seed) -> None:
         click.echo(f"written to {out}")
 
 
-_PLANNERS = ("map6", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0", "heuristic")
+_PLANNERS = ("map6", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0", "heuristic",
+             "oracle")
 
 
 def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None,
-                  collision_check: bool = False):
-    planner = _make_base_planner(name, model_dir, model_dir_4dof)
+                  collision_check: bool = False, model_dir_topdown: Path | None = None):
+    planner = _make_base_planner(name, model_dir, model_dir_4dof,
+                                 model_dir_topdown=model_dir_topdown)
     if collision_check:
         from sbi_grasp.collision import CollisionCheckedPlanner
 
@@ -189,7 +324,8 @@ def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None
     return planner
 
 
-def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None):
+def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None, *,
+                       model_dir_topdown: Path | None = None, oracle_candidates: int = 50):
     from inference.models_store import load_trained
     from inference.planner import (
         BestOfProposalPlanner,
@@ -200,11 +336,15 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
 
     if name == "heuristic":
         return HeuristicPlanner()
+    if name == "oracle":
+        from sbi_grasp.evaluation import OraclePlanner
+
+        return OraclePlanner(oracle_candidates)
     if name == "map4":
         t = load_trained(model_dir_4dof, model="topdown_4dof")
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
     if name == "map6-topdown":
-        t = load_trained(None, model="packed_6dof_topdown")
+        t = load_trained(model_dir_topdown, model="packed_6dof_topdown")
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF (approach prior)")
     t = load_trained(model_dir, model="packed_6dof")
     if name == "map6":
@@ -217,20 +357,136 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
                                  name=f"best of {proposal} (6-DoF posterior)")
 
 
+#: The model folder option each planner reads (``None``: needs no model).
+_MODEL_OPTION = {"map6": "--model-dir", "sample6": "--model-dir", "best-uniform": "--model-dir",
+                 "best-p0": "--model-dir", "map6-topdown": "--model-dir-topdown",
+                 "map4": "--model-dir-4dof", "heuristic": None, "oracle": None}
+
+
+class _ReachPerRound:
+    """``ReachablePlanner`` reseeded at every round, so a round's IK and path draws depend on
+    (seed, round, attempt) only: resumed and parallel runs give the same records."""
+
+    def __init__(self, planner) -> None:
+        from sbi_grasp.reach import ReachablePlanner, panda_arm
+
+        self.inner = ReachablePlanner(planner, panda_arm(), max_candidates=3)
+        self.name = self.inner.name
+        self.last_info: dict = {}
+
+    def start_round(self, seed: int, round_index: int) -> None:
+        import numpy as np
+
+        ss = np.random.SeedSequence(int(seed), spawn_key=(int(round_index), 4))
+        self.inner.seed = int(ss.generate_state(1)[0])
+        self.inner.history.clear()
+
+    def plan(self, points, rng):
+        grasps = self.inner.plan(points, rng)
+        self.last_info = {"first_choice_reachable":
+                          self.inner.history[-1].get("first_choice_reachable")}
+        return grasps
+
+    def close(self) -> None:
+        close = getattr(self.inner.planner, "close", None)
+        if close is not None:
+            close()
+
+
+class _VariantPlanners:
+    """Builds the planner of an evaluation row (picklable, for worker processes)."""
+
+    def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates) -> None:
+        self.model_dir = model_dir
+        self.model_dir_4dof = model_dir_4dof
+        self.model_dir_topdown = model_dir_topdown
+        self.oracle_candidates = oracle_candidates
+
+    def __call__(self, variant):
+        planner = _make_base_planner(variant.planner, self.model_dir, self.model_dir_4dof,
+                                     model_dir_topdown=self.model_dir_topdown,
+                                     oracle_candidates=self.oracle_candidates)
+        if variant.collision_check:
+            from sbi_grasp.collision import CollisionCheckedPlanner
+
+            planner = CollisionCheckedPlanner(planner)
+        if variant.reachability:
+            planner = _ReachPerRound(planner)
+        return planner
+
+
+def _evaluation_variants(planners, collision_check: bool, require_reachability: bool) -> list:
+    """The table's rows: every planner, and its checked / reachable variants (not the oracle,
+    which tries its grasps in the simulator)."""
+    from sbi_grasp.evaluation import Variant
+
+    variants = []
+    for name in dict.fromkeys(planners):
+        if name == "oracle":
+            variants.append(Variant("oracle", name))
+            continue
+        for checked in ([False, True] if collision_check else [False]):
+            key = f"{name}+cc" if checked else name
+            variants.append(Variant(key, name, checked, False))
+            if require_reachability:
+                variants.append(Variant(f"{key}+reach", name, checked, True))
+    return variants
+
+
+def _check_model_options(planners, model_dirs: dict) -> None:
+    """Refuse a model folder that no requested planner reads (it would be silently ignored)."""
+    used = {_MODEL_OPTION[p] for p in planners}
+    for option, path in model_dirs.items():
+        if path is not None and option not in used:
+            readers = sorted(p for p, o in _MODEL_OPTION.items() if o == option)
+            raise click.UsageError(
+                f"{option} {path} is read by no requested planner ({', '.join(planners)}); it is "
+                f"the model of {', '.join(readers)}")
+
+
 @main.command()
 @click.option("--planner", "planners", type=click.Choice(_PLANNERS), multiple=True,
-              default=("map6", "heuristic"), show_default=True)
-@click.option("--rounds", type=click.IntRange(min=1), default=100, show_default=True)
-@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True)
-@click.option("--n-objects", type=click.IntRange(min=1), default=5, show_default=True)
+              default=("map6", "heuristic"), show_default=True,
+              help="planner to evaluate (repeat for several; the first is the reference of the "
+                   "paired differences); 'oracle' tries candidates in the simulator: the ceiling")
+@click.option("--rounds", type=click.IntRange(min=1), default=100, show_default=True,
+              help="clutter-removal rounds per seed (one scene each)")
+@click.option("--seeds", type=click.IntRange(min=1), default=1, show_default=True,
+              help="number of root seeds; rounds of all seeds are pooled")
+@click.option("--first-seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="the seeds are first-seed … first-seed + seeds − 1")
+@click.option("--n-objects", type=click.IntRange(min=1), default=5, show_default=True,
+              help="objects requested per round")
 @click.option("--objects", default=None,
               help="evaluation objects (default: $SBI_GRASP_OBJECTS, else the embedded set); "
                    "the 'test' split is used")
+@click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
+              show_default=True,
+              help="scene layout: VGN's packed scenes, or a pile dropped into a box that is "
+                   "then removed")
+@click.option("--dynamics", type=click.Choice(["vgn", "prior"]), default="vgn",
+              show_default=True,
+              help="grasp dynamics: 'vgn', the benchmark's contact parameters (finger-object "
+                   "friction 1.0, finger spinning friction 0.1, 20 N per finger), or 'prior', "
+                   "friction and force drawn from p(z) as in training")
+@click.option("--allow-contact", is_flag=True,
+              help="VGN's clutter-removal contact rule: a hand that touches something on the "
+                   "approach stops and still closes (default: strict, such a grasp fails)")
 @click.option("--max-failures", type=click.IntRange(min=1), default=2, show_default=True,
               help="consecutive failed attempts that end a round (VGN: 2; the paper: 3)")
-@click.option("--placement-attempts", type=click.IntRange(min=1), default=12, show_default=True)
-@click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None)
-@click.option("--model-dir-4dof", type=click.Path(file_okay=False, path_type=Path), default=None)
+@click.option("--placement-attempts", type=click.IntRange(min=1), default=12, show_default=True,
+              help="placement budget of a packed scene (VGN: 12)")
+@click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="run directory or model folder of the 6-DoF planners map6, sample6, "
+                   "best-uniform, best-p0 (default: the shipped packed_6dof)")
+@click.option("--model-dir-topdown", type=click.Path(file_okay=False, path_type=Path),
+              default=None,
+              help="run directory or model folder of map6-topdown (default: the shipped "
+                   "packed_6dof_topdown)")
+@click.option("--model-dir-4dof", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="run directory or model folder of map4 (default: the shipped topdown_4dof)")
+@click.option("--oracle-candidates", type=click.IntRange(min=1), default=50, show_default=True,
+              help="candidates the oracle tries per view")
 @click.option("--require-reachability", is_flag=True,
               help="also run every planner behind the arm's IK and path check (Panda arm), and "
                    "report both")
@@ -241,108 +497,46 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="write every round's record to this JSON file (rewritten as planners finish)")
-def evaluate(planners, rounds, seeds, n_objects, objects, max_failures, placement_attempts,
-             model_dir, model_dir_4dof, require_reachability, collision_check, workers,
+              help="JSON summary with every attempt, rewritten as rounds finish; finished "
+                   "rounds are kept in a folder beside it (eval.json: eval.rounds/), so "
+                   "rerunning the command resumes (default: out/evaluate/<digest of the "
+                   "settings>.json)")
+def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, scenario, dynamics,
+             allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
+             model_dir_4dof, oracle_candidates, require_reachability, collision_check, workers,
              out) -> None:
-    """Clutter removal in the packed scenario (Table I): GSR, DR and planning time."""
-    import json
+    """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
+    planner, and planning time. Resumable with --out."""
+    from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
+    from sbi_grasp.evaluation import run_evaluation as run
+    from sbi_grasp.sim.gripper import panda_hand
 
-    import numpy as np
-
-    from sbi_grasp.evaluation import ClutterConfig
-
+    planners = tuple(dict.fromkeys(planners))
+    _check_model_options(planners, {"--model-dir": model_dir,
+                                    "--model-dir-topdown": model_dir_topdown,
+                                    "--model-dir-4dof": model_dir_4dof})
     config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects,
                            max_consecutive_failures=max_failures,
-                           placement_attempts=placement_attempts)
-    variants = []  # (key, planner name, collision check, reachability)
-    for name in planners:
-        for checked in ([False, True] if collision_check else [False]):
-            key = f"{name}+cc" if checked else name
-            variants.append((key, name, checked, False))
-            if require_reachability:
-                variants.append((f"{key}+reach", name, checked, True))
-    tasks = [(*v, s, config, model_dir, model_dir_4dof) for v in variants for s in range(seeds)]
-    results: dict = {}
-    done: dict[str, list] = {v[0]: [] for v in variants}
+                           placement_attempts=placement_attempts, scenario=scenario,
+                           dynamics=dynamics, allow_contact=allow_contact)
+    variants = _evaluation_variants(planners, collision_check, require_reachability)
 
-    def finish(key: str) -> None:
-        runs = sorted(done[key], key=lambda r: r["seed"])
-        gsr = np.array([r["result"]["gsr"] for r in runs]) * 100
-        dr = np.array([r["result"]["dr"] for r in runs]) * 100
-        t = np.array([r["result"]["plan_seconds_median"] for r in runs])
-        results[key] = {"planner": runs[0]["planner"], "gsr_mean": gsr.mean(),
-                        "gsr_std": gsr.std(), "dr_mean": dr.mean(), "dr_std": dr.std(),
-                        "plan_seconds_median": float(np.median(t)),
-                        "seeds": [r["result"] for r in runs]}
-        first = [f for r in runs for f in (r["first_choice_reachable"] or [])]
-        if runs[0]["first_choice_reachable"] is not None:
-            results[key]["first_choice_reachable"] = (sum(first) / len(first) if first
-                                                      else float("nan"))
-        if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            tmp = out.with_name(out.name + ".tmp")
-            tmp.write_text(json.dumps({"config": config.__dict__, "results": results},
-                                      indent=2, default=float))
-            tmp.replace(out)
+    def path(p):
+        return None if p is None else str(Path(p).resolve())
 
-    def collect(record: dict) -> None:
-        done[record["key"]].append(record)
-        if len(done[record["key"]]) == seeds:
-            finish(record["key"])
-
-    if workers == 1:
-        for task in tasks:
-            collect(_evaluate_seed(task, progress=True))
-    else:
-        import concurrent.futures
-        import multiprocessing
-
-        import torch
-        from tqdm.auto import tqdm
-
-        with concurrent.futures.ProcessPoolExecutor(
-                max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=torch.set_num_threads,
-                initargs=(torch.get_num_threads(),)) as pool:
-            futures = [pool.submit(_evaluate_seed, task) for task in tasks]
-            for fut in tqdm(concurrent.futures.as_completed(futures), total=len(futures),
-                            desc="evaluate", unit="seed"):
-                collect(fut.result())
-    click.echo(f"{'planner':<34} {'GSR %':>14} {'DR %':>14} {'plan s':>8}")
-    for key in done:
-        r = results[key]
-        reach = (f"  first choice reachable {100 * r['first_choice_reachable']:.0f} %"
-                 if "first_choice_reachable" in r else "")
-        click.echo(f"{r['planner']:<34} {r['gsr_mean']:6.1f} ± {r['gsr_std']:4.1f}  "
-                   f"{r['dr_mean']:6.1f} ± {r['dr_std']:4.1f}  "
-                   f"{r['plan_seconds_median']:8.3f}{reach}")
-    click.echo(f"({rounds} rounds × {seeds} seeds, {n_objects} objects requested, "
-               f"placement budget {placement_attempts}, {max_failures} consecutive failures "
-               "end a round)")
-
-
-def _evaluate_seed(task: tuple, progress: bool = False) -> dict:
-    """One (planner variant, seed) of ``evaluate``; runs in a worker process when asked."""
-    from sbi_grasp.evaluation import clutter_removal
-
-    key, name, checked, reach, seed, config, model_dir, model_dir_4dof = task
-    planner = _make_planner(name, model_dir, model_dir_4dof, checked)
-    if reach:
-        from sbi_grasp.reach import ReachablePlanner, panda_arm
-
-        planner = ReachablePlanner(planner, panda_arm(), max_candidates=3)
-    result = clutter_removal(planner, config, seed=seed, progress=progress)
-    first = None
-    history = getattr(planner, "history", None)
-    if history is not None:
-        first = [h["first_choice_reachable"] for h in history
-                 if h.get("first_choice_reachable") is not None]
-    close = getattr(planner, "close", None)
-    if close is not None:
-        close()
-    return {"key": key, "seed": seed, "planner": planner.name, "result": result.to_dict(),
-            "first_choice_reachable": first}
+    stamp = {"model_dir": path(model_dir), "model_dir_topdown": path(model_dir_topdown),
+             "model_dir_4dof": path(model_dir_4dof), "oracle_candidates": oracle_candidates,
+             "hand": str(panda_hand().urdf)}
+    out = default_out(config, stamp) if out is None else out
+    factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates)
+    try:
+        summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
+                      stamp=stamp, workers=workers, extra={"models": stamp})
+    except ConfigMismatchError as err:
+        raise click.ClickException(str(err)) from err
+    for line in format_table(summary):
+        click.echo(line)
+    click.echo(f"written to {out} (rerun the command to resume or extend it)")
 
 
 @main.command()
@@ -351,13 +545,79 @@ def _evaluate_seed(task: tuple, progress: bool = False) -> dict:
               help="HTML file to write (default: RUN_DIR/report.html)")
 @click.option("--scene", "scene_index", type=click.IntRange(min=0), default=0, show_default=True,
               help="held-out scene shown in the posterior figure")
-@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="seed of the calibration and of the shown scene's sampler and MAP")
 def report(run_dir, out, scene_index, seed) -> None:
     """Write the run's self-contained HTML report (coverage, Table II, figures, MCMC health)."""
     from diagnostics.report import build_report
 
     path = build_report(run_dir, out, scene_index=scene_index, seed=seed)
     click.echo(f"report written to {path}")
+
+
+@main.command()
+@click.option("--model", default=None,
+              help="a shipped model (packed_6dof, packed_6dof_topdown, topdown_4dof); "
+                   "default packed_6dof")
+@click.option("--model-dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
+              default=None, help="an SNRE run directory or an exported model folder")
+@click.option("--objects", required=True, help="folder of object URDFs (its test split is used)")
+@click.option("--scenes", type=click.IntRange(min=1), default=100, show_default=True,
+              help="fresh held-out scenes")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="fixes the scenes, the truths and the samplers")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="output folder (rerun the same command to resume)")
+@click.option("--grasps", default=None,
+              help="grasps per scene drawn from each round's proposal, comma-separated "
+                   "(default 800 for p0, 60 for later rounds)")
+@click.option("--samples", "m_samples", type=click.IntRange(min=2), default=64,
+              show_default=True, help="posterior samples per scene and variant")
+@click.option("--chains", "num_chains", type=click.IntRange(min=1), default=32,
+              show_default=True)
+@click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=50,
+              show_default=True)
+@click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=6,
+              show_default=True)
+@click.option("--members/--no-members", default=True, show_default=True,
+              help="also score every ensemble member alone")
+@click.option("--control-truths", type=click.IntRange(min=0), default=4, show_default=True,
+              help="exact p0 truths per scene for the sampler control (0: none)")
+def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, num_chains,
+              warmup_steps, num_steps, members, control_truths) -> None:
+    """Expected coverage of a trained model on fresh held-out scenes (coverage.json/.png)."""
+    import numpy as np
+
+    from diagnostics.calibrate import calibrate as run_calibration
+
+    if model is not None and model_dir is not None:
+        raise click.UsageError("give --model or --model-dir, not both")
+    counts = None
+    if grasps is not None:
+        try:
+            counts = [int(g) for g in grasps.split(",")]
+        except ValueError as err:
+            raise click.BadParameter(f"expected comma-separated integers, got {grasps!r}",
+                                     param_hint="--grasps") from err
+    result = run_calibration(model_dir, model or "packed_6dof", objects=objects, scenes=scenes,
+                             seed=seed, out=out, grasps=counts, m_samples=m_samples,
+                             num_chains=num_chains, warmup_steps=warmup_steps,
+                             num_steps=num_steps, members=members,
+                             control_truths=control_truths)
+    for r in result["rounds"]:
+        e, c = r["ensemble"], r["control"]
+        line = f"round {r['round']}: {r['truths']} truths in {r['scenes_with_truths']} scenes"
+        if e:
+            members_area = [m["signed_area"] for m in r["members"] if m]
+            line += (f"; ensemble signed area {e['signed_area']:+.3f} (band outside the "
+                     f"diagonal at {len(e['diagonal_outside_band'])} levels)")
+            if members_area:
+                line += f"; members' mean {np.mean(members_area):+.3f}"
+        if c:
+            line += (f"; sampler control {c['signed_area']:+.3f} (outside at "
+                     f"{len(c['diagonal_outside_band'])} levels)")
+        click.echo(line)
+    click.echo(f"written to {out}/coverage.json and coverage.png")
 
 
 if __name__ == "__main__":

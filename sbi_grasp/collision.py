@@ -4,7 +4,7 @@ A grasp executes in three moves (:mod:`sbi_grasp.sim.gripper`): the open hand at
 ``d`` = 5 cm behind the grasp pose, a straight approach along its z axis, and the closing. The
 approach fails as soon as the hand touches anything; the planner can predict much of that from
 its own observation. In the TCP frame the hand is a few boxes (palm and open fingers,
-:meth:`~sbi_grasp.sim.gripper.GraspSimulator.link_boxes`), and the approach sweeps each box
+:meth:`~sbi_grasp.sim.hand.HandSpec.link_boxes`), and the approach sweeps each box
 along ``-z`` by ``d``: box ``[l, u]`` sweeps ``[l_x, u_x] × [l_y, u_y] × [l_z - d, u_z]``. A
 grasp ``h = (x, q)`` is predicted to collide when
 
@@ -13,38 +13,47 @@ grasp ``h = (x, q)`` is predicted to collide when
   noise), or
 * a corner of a swept box lies below the table top (the table is a known plane).
 
-What the camera did not see (the far side of objects) cannot be checked; the check only removes
-grasps that would certainly hit something. :class:`CollisionCheckedPlanner` applies it to any
-planner: the predicted-free candidates come first, in the planner's order, then the others.
+What the camera did not see (the far side of objects, objects behind others) is not in the
+cloud. The occupancy network completes the shapes from the cloud (it is what p(o | h, P) reads),
+so :func:`occupancy_collisions` tests the swept volume against it too: the swept boxes are
+filled with a grid of points (spacing ``spacing``), those inside the workspace cube and above
+the table are queried, and a grasp is predicted to collide when at least ``min_points`` of them
+have an occupancy probability of ``threshold`` or more. The occupancy query is passed in as a
+callable ``(cloud (M, 3), queries (Q, 3)) -> probabilities (Q,)``, so this module does not
+depend on the networks; the planners of :mod:`inference.planner` that hold an occupancy network
+offer it as ``occupancy_probability(points, queries)``.
+
+:class:`CollisionCheckedPlanner` applies the checks to any planner: the predicted-free
+candidates come first, in the planner's order, then the others.
 """
 
 from __future__ import annotations
 
-import functools
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from sbi_grasp.geometry import TABLE_HEIGHT, check_grasps, quat_to_matrix
+from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
 
-__all__ = ["hand_boxes", "cloud_collisions", "CollisionCheckedPlanner"]
+__all__ = ["hand_boxes", "cloud_collisions", "swept_points", "occupancy_collisions",
+           "CollisionCheckedPlanner", "OccupancyQuery"]
+
+#: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
+OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 #: Points of a batch of grasps × cloud handled at once (memory of the TCP-frame transform).
 _CHUNK = 2_000_000
 
 
-@functools.lru_cache(maxsize=4)
-def _hand_boxes(urdf: str | None) -> np.ndarray:
-    from sbi_grasp.sim.gripper import GraspSimulator, panda_hand
-    from sbi_grasp.sim.world import World
-
-    with World() as world:
-        return GraspSimulator(world, hand=panda_hand(urdf)).link_boxes()
-
-
 def hand_boxes(urdf: str | None = None) -> np.ndarray:
-    """Boxes ``(K, 2, 3)`` of the open hand in its TCP frame (``None``: the default hand)."""
-    return _hand_boxes(None if urdf is None else str(urdf)).copy()
+    """Boxes ``(K, 2, 3)`` of the open hand's links in its TCP frame (``None``: the default hand).
+
+    :meth:`sbi_grasp.sim.hand.HandSpec.link_boxes`: tight around the shape pybullet collides.
+    """
+    from sbi_grasp.sim.hand import panda_hand
+
+    return panda_hand(urdf).link_boxes()
 
 
 def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, *,
@@ -68,9 +77,7 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
         raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
     h = np.asarray(grasps, dtype=np.float64)
     check_grasps(h)
-    B = hand_boxes() if boxes is None else np.asarray(boxes, dtype=np.float64)
-    if B.ndim != 3 or B.shape[1:] != (2, 3) or not (B[:, 1] >= B[:, 0]).all():
-        raise ValueError(f"boxes must be (K, 2, 3) with min <= max, got shape {B.shape}")
+    B = _check_boxes(boxes)
     if not pregrasp_distance >= 0:
         raise ValueError(f"pregrasp_distance must be non-negative, got {pregrasp_distance}")
     if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
@@ -93,29 +100,145 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
     return hits
 
 
+def _check_boxes(boxes: np.ndarray | None) -> np.ndarray:
+    B = hand_boxes() if boxes is None else np.asarray(boxes, dtype=np.float64)
+    if B.ndim != 3 or B.shape[1:] != (2, 3) or not (B[:, 1] >= B[:, 0]).all():
+        raise ValueError(f"boxes must be (K, 2, 3) with min <= max, got shape {B.shape}")
+    return B
+
+
+def swept_points(boxes: np.ndarray | None = None, *, pregrasp_distance: float = 0.05,
+                 spacing: float = 0.01) -> np.ndarray:
+    """A grid of points ``(Q, 3)`` filling the hand's swept boxes, in the TCP frame.
+
+    Each box ``[l, u]`` swept to ``[l_x, u_x] × [l_y, u_y] × [l_z - d, u_z]`` holds a grid with
+    at most ``spacing`` between neighbours along each axis, faces included.
+    """
+    B = _check_boxes(boxes)
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"spacing must be positive, got {spacing}")
+    if not pregrasp_distance >= 0:
+        raise ValueError(f"pregrasp_distance must be non-negative, got {pregrasp_distance}")
+    out = []
+    for lo, hi in B:
+        lo = lo - [0.0, 0.0, pregrasp_distance]
+        axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / spacing)) + 1))
+                for a, b in zip(lo, hi, strict=True)]
+        out.append(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+    return np.concatenate(out)
+
+
+def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
+                         boxes: np.ndarray | None = None, *, pregrasp_distance: float = 0.05,
+                         spacing: float = 0.01, threshold: float = 0.5, min_points: int = 2,
+                         table_height: float = TABLE_HEIGHT) -> np.ndarray:
+    """Which grasps' approach would hit the occupancy network's completed shapes (module notes).
+
+    Args:
+        occupancy: ``(cloud, queries (Q, 3)) -> (Q,)`` occupancy probabilities in [0, 1].
+        points: the cloud ``(M, 3)`` in F_S the network reads.
+        grasps: ``(N, 7)`` grasps ``(x, q)`` in F_S.
+        boxes: the hand's boxes in the TCP frame (default: :func:`hand_boxes`).
+        pregrasp_distance: length of the approach.
+        spacing: grid spacing of the swept points (:func:`swept_points`).
+        threshold: occupancy probability from which a point counts as occupied.
+        min_points: occupied swept points that make a collision.
+        table_height: swept points at or below the table top are left to the table test.
+
+    Returns:
+        ``(N,)`` bool, True where a collision is predicted.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
+    h = np.asarray(grasps, dtype=np.float64)
+    check_grasps(h)
+    if not callable(occupancy):
+        raise TypeError(f"occupancy must be a callable (cloud, queries) -> probabilities, got "
+                        f"{type(occupancy).__name__}")
+    if not 0 < threshold < 1:
+        raise ValueError(f"threshold must be in (0, 1), got {threshold}")
+    if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
+        raise ValueError(f"min_points must be a positive int, got {min_points!r}")
+    local = swept_points(boxes, pregrasp_distance=pregrasp_distance, spacing=spacing)
+    q = h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True)
+    R = quat_to_matrix(q)
+    world = np.einsum("nij,qj->nqi", R, local) + h[:, None, :3]  # (N, Q, 3)
+    keep = ((world >= 0.0) & (world <= WORKSPACE_SIZE)).all(-1) & (world[..., 2] > table_height)
+    hits = np.zeros(len(h), dtype=bool)
+    if not keep.any():
+        return hits
+    prob = np.asarray(occupancy(P, world[keep]), dtype=np.float64).reshape(-1)
+    if prob.shape != (int(keep.sum()),) or not np.isfinite(prob).all():
+        raise ValueError(f"the occupancy query returned {prob.shape} values for "
+                         f"{int(keep.sum())} points (or non-finite ones)")
+    occupied = np.zeros(keep.shape, dtype=bool)
+    occupied[keep] = prob >= threshold
+    return occupied.sum(-1) >= min_points
+
+
 class CollisionCheckedPlanner:
-    """Any planner with its candidates reordered: predicted-free first (:func:`cloud_collisions`).
+    """Any planner with its candidates reordered: predicted-free first.
+
+    A candidate is predicted to collide when :func:`cloud_collisions` flags it or, with an
+    occupancy query, :func:`occupancy_collisions` does.
 
     Args:
         planner: a planner (``plan(points, rng) -> (K, 7)`` ranked best first).
         urdf: the hand whose boxes are checked (``None``: the default hand).
         min_points: as :func:`cloud_collisions`.
+        occupancy: the occupancy query (:data:`OccupancyQuery`); ``None`` takes the wrapped
+            planner's ``occupancy_probability`` method when it has one (the planners of
+            :mod:`inference.planner` built on a trained run do); ``False`` checks the cloud
+            only.
+        occupancy_threshold, occupancy_points, spacing: ``threshold``, ``min_points`` and
+            ``spacing`` of :func:`occupancy_collisions`.
+
+    Attributes:
+        last: of the last plan, ``collides`` (bool per candidate, in the planner's order),
+            ``cloud`` and ``occupancy`` (each check's own flags; ``None`` without a query) and
+            ``first_choice_free``.
     """
 
-    def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3) -> None:
+    def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
+                 occupancy: OccupancyQuery | bool | None = None,
+                 occupancy_threshold: float = 0.5, occupancy_points: int = 2,
+                 spacing: float = 0.01) -> None:
         self.planner = planner
         self.boxes = hand_boxes(urdf)
         self.min_points = min_points
-        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + cloud check"
+        if occupancy is None:
+            occupancy = getattr(planner, "occupancy_probability", None)
+        elif occupancy is True:
+            occupancy = getattr(planner, "occupancy_probability", None)
+            if occupancy is None:
+                raise ValueError(f"planner {getattr(planner, 'name', planner)!r} has no "
+                                 "occupancy_probability; pass the occupancy query itself")
+        elif occupancy is not False and not callable(occupancy):
+            raise TypeError("occupancy must be a callable, True, False or None, got "
+                            f"{type(occupancy).__name__}")
+        self.occupancy = occupancy or None
+        self.occupancy_threshold = occupancy_threshold
+        self.occupancy_points = occupancy_points
+        self.spacing = spacing
+        check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
+        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
         self.last: dict = {}
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         grasps = np.asarray(self.planner.plan(points, rng))
         if len(grasps) == 0:
             return grasps
-        hits = cloud_collisions(points, grasps, self.boxes, min_points=self.min_points)
+        cloud = cloud_collisions(points, grasps, self.boxes, min_points=self.min_points)
+        occupied = None
+        if self.occupancy is not None:
+            occupied = occupancy_collisions(
+                self.occupancy, points, grasps, self.boxes, spacing=self.spacing,
+                threshold=self.occupancy_threshold, min_points=self.occupancy_points)
+        hits = cloud if occupied is None else cloud | occupied
         order = np.concatenate([np.flatnonzero(~hits), np.flatnonzero(hits)])
-        self.last = {"collides": hits, "first_choice_free": not bool(hits[0])}
+        self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied,
+                     "first_choice_free": not bool(hits[0])}
         return grasps[order]
 
     def close(self) -> None:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -57,11 +58,21 @@ import trimesh
 from sbi_grasp.geometry import Workspace
 
 __all__ = [
+    "EmptyCloudError",
+    "TooFewPointsError",
+    "MIN_OBJECT_POINTS",
     "depth_to_points",
     "table_depth_scale",
     "object_points",
     "resample_points",
+    "voxel_downsample",
     "point_cloud",
+    "prepare_cloud",
+    "cloud_from_depth",
+    "camera_matrix",
+    "camera_pose_matrix",
+    "read_cloud",
+    "read_depth",
     "check_point_cloud",
     "occupancy_labels",
     "winding_number",
@@ -70,6 +81,18 @@ __all__ = [
 ]
 
 _WORKSPACE = Workspace()
+#: Fewest distinct object points a cloud must hold to be planned on. The networks read clouds of
+#: 2,048 points; below 1/8 of that, resampling repeats every point more than eight times on
+#: average and the tri-plane features of the occupancy encoder are mostly empty cells.
+MIN_OBJECT_POINTS = 256
+
+
+class EmptyCloudError(ValueError):
+    """No point of a view lies on an object: nothing inside the workspace above the table."""
+
+
+class TooFewPointsError(ValueError):
+    """A cloud with fewer object points than :data:`MIN_OBJECT_POINTS`."""
 #: Number of (point, triangle) pairs evaluated at once by :func:`winding_number`.
 _WINDING_CHUNK = 500_000
 
@@ -219,9 +242,28 @@ def resample_points(points: Any, num_points: int, rng: np.random.Generator) -> n
     return p[idx]
 
 
+def voxel_downsample(points: Any, voxel: float) -> np.ndarray:
+    """Centroids of the occupied cells of a grid of side ``voxel``. ``(N, 3) → (M, 3)``."""
+    points = np.asarray(points, float)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
+    if not np.isfinite(points).all():
+        raise ValueError("points contain NaN or infinite values")
+    if not voxel > 0:
+        raise ValueError(f"voxel size must be positive, got {voxel}")
+    if len(points) == 0:
+        return points.reshape(0, 3)
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse.reshape(-1), points)
+    return sums / counts[:, None]
+
+
 def point_cloud(depth: np.ndarray, K: Any, T_world_cam: Any, rng: np.random.Generator,
                 workspace: Workspace = _WORKSPACE, num_points: int = 2048,
-                table_margin: float = 0.01, correct_scale: bool = True) -> np.ndarray:
+                table_margin: float = 0.01, correct_scale: bool = True,
+                min_points: int = 1) -> np.ndarray:
     """The observation ``P = f(I, T_WC, K)`` (eq. 19): object points in F_S, exactly sized.
 
     Back-projects the valid pixels (:func:`depth_to_points`), undoes the view's global depth
@@ -238,12 +280,14 @@ def point_cloud(depth: np.ndarray, K: Any, T_world_cam: Any, rng: np.random.Gene
         num_points: size of the returned cloud.
         table_margin: points up to this height above the table top count as table, metres.
         correct_scale: undo the global depth scale (``False``: the raw back-projection).
+        min_points: fewest distinct object points accepted.
 
     Returns:
         ``(num_points, 3)`` float32 in F_S.
 
     Raises:
-        ValueError: when no object point remains (e.g. an empty table).
+        EmptyCloudError: when no object point remains (e.g. an empty table).
+        TooFewPointsError: when fewer than ``min_points`` distinct object points remain.
     """
     _check_rng(rng)
     pts = depth_to_points(depth, K, T_world_cam)
@@ -254,10 +298,240 @@ def point_cloud(depth: np.ndarray, K: Any, T_world_cam: Any, rng: np.random.Gene
             pts = c + (pts - c) / alpha
     pts = object_points(pts, workspace, table_margin)
     if len(pts) == 0:
-        raise ValueError("point cloud has no points: no valid depth pixel lies inside the "
+        raise EmptyCloudError("point cloud has no points: no valid depth pixel lies inside the "
                          f"workspace above the table (z > {workspace.table_height} + "
                          f"{table_margin}); is the table empty or the camera looking away?")
+    if min_points > 1:
+        _check_enough(pts, min_points, num_points)
     return resample_points(pts, num_points, rng).astype(np.float32)
+
+
+def _integer(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise TypeError(f"{name} must be an integer, got {type(value).__name__}")
+    return int(value)
+
+
+def prepare_cloud(points: Any, rng: np.random.Generator, workspace: Workspace = _WORKSPACE,
+                  num_points: int = 2048, table_margin: float = 0.01,
+                  min_points: int = MIN_OBJECT_POINTS) -> np.ndarray:
+    """A cloud given in F_S made ready for planning: object points only, exactly sized.
+
+    Drops the points outside the workspace cube and those of the table (:func:`object_points`)
+    and resamples the rest to ``num_points`` (:func:`resample_points`; a cloud that already
+    holds exactly ``num_points`` object points is kept as it is, in its order).
+
+    Args:
+        points: ``(N, 3)`` in the workspace frame F_S, metres.
+        rng: random generator for the resampling.
+        workspace: the workspace cube and its table height.
+        num_points: size of the returned cloud.
+        table_margin: points up to this height above the table top count as table, metres.
+        min_points: fewest distinct object points accepted (:data:`MIN_OBJECT_POINTS`).
+
+    Returns:
+        ``(num_points, 3)`` float32 in F_S.
+
+    Raises:
+        EmptyCloudError: no point lies inside the workspace above the table.
+        TooFewPointsError: fewer than ``min_points`` distinct object points.
+    """
+    _check_rng(rng)
+    min_points = _integer(min_points, "min_points")
+    p = _check_points(points)
+    if len(p) == 0:
+        raise EmptyCloudError("the point cloud holds no points: nothing to grasp")
+    obj = object_points(p, workspace, table_margin)
+    if len(obj) == 0:
+        raise EmptyCloudError(
+            f"nothing above the table: none of the cloud's {len(p)} points lies inside the "
+            f"workspace [0, {workspace.size}]^3 higher than the table top (z > "
+            f"{workspace.table_height} + {table_margin} m); is the cloud in the workspace frame, "
+            "in metres?")
+    _check_enough(obj, min_points, num_points)
+    if len(obj) == num_points:
+        return obj.astype(np.float32)
+    return resample_points(obj, num_points, rng).astype(np.float32)
+
+
+def _check_enough(obj: np.ndarray, min_points: int, num_points: int) -> None:
+    distinct = len(np.unique(obj, axis=0))
+    if distinct < min_points:
+        raise TooFewPointsError(
+            f"the cloud holds {distinct} distinct object points above the table; planning needs "
+            f"at least {min_points}: the networks read {num_points}-point clouds, and one "
+            f"resampled from fewer than {min_points} points repeats each point more than "
+            f"{num_points // min_points} times")
+
+
+def camera_matrix(intrinsics: Any) -> np.ndarray:
+    """The ``(3, 3)`` intrinsic matrix ``K`` of a pinhole camera.
+
+    Args:
+        intrinsics: ``(fx, fy, cx, cy)`` in pixels (pixel centres at integers), a ``(3, 3)``
+            matrix, or an object with a ``K`` attribute such as
+            :class:`~sbi_grasp.sim.camera.CameraIntrinsics`.
+    """
+    a = np.asarray(getattr(intrinsics, "K", intrinsics), dtype=np.float64)
+    if a.shape == (4,):
+        fx, fy, cx, cy = a
+        a = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    elif a.shape != (3, 3):
+        raise ValueError(f"intrinsics must be (fx, fy, cx, cy) or a 3 x 3 matrix, got shape "
+                         f"{a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("intrinsics must be finite numbers")
+    if not (a[0, 0] > 0 and a[1, 1] > 0):
+        raise ValueError(f"focal lengths must be positive, got fx = {a[0, 0]}, fy = {a[1, 1]}")
+    if not np.allclose(a[2], [0.0, 0.0, 1.0]):
+        raise ValueError(f"the intrinsic matrix's last row must be (0, 0, 1), got {a[2]}")
+    return a
+
+
+def camera_pose_matrix(pose: Any) -> np.ndarray:
+    """The camera pose ``T_ws_cam (4, 4)``: camera frame (OpenCV axes) → workspace frame F_S.
+
+    Args:
+        pose: ``(x, y, z, qx, qy, qz, qw)`` (position in metres, scalar-last unit quaternion)
+            or a ``(4, 4)`` rigid transform.
+    """
+    a = np.asarray(pose, dtype=np.float64)
+    if a.shape not in ((7,), (4, 4)):
+        raise ValueError(f"camera pose must be (x, y, z, qx, qy, qz, qw) or a 4 x 4 matrix, "
+                         f"got shape {a.shape}")
+    if not np.isfinite(a).all():
+        raise ValueError("camera pose must be finite numbers")
+    if a.shape == (7,):
+        norm = float(np.linalg.norm(a[3:]))
+        if abs(norm - 1.0) > 1e-3:
+            raise ValueError(f"the camera pose's quaternion (qx, qy, qz, qw) must have unit "
+                             f"length, got {norm:.4f}")
+        from sbi_grasp.geometry import pose_matrix
+
+        return pose_matrix(a[:3], a[3:] / norm)
+    R = a[:3, :3]
+    if (not np.allclose(a[3], [0.0, 0.0, 0.0, 1.0])
+            or not np.allclose(R.T @ R, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0):
+        raise ValueError("camera pose matrix must be a rigid transform (rotation, translation, "
+                         "last row (0, 0, 0, 1))")
+    return a
+
+
+def cloud_from_depth(depth: Any, intrinsics: Any, T_ws_cam: Any, *,
+                     rng: np.random.Generator | None = None, seed: int = 0,
+                     workspace: Workspace = _WORKSPACE, num_points: int = 2048,
+                     table_margin: float = 0.01, min_points: int = MIN_OBJECT_POINTS,
+                     correct_scale: bool = True) -> np.ndarray:
+    """The cloud a planner reads, from a depth camera's image (the package's own perception).
+
+    Back-projects the image, undoes the global depth scale measured on the table, removes the
+    table and everything outside the workspace, and resamples to ``num_points``
+    (:func:`point_cloud`), after checking the inputs a real camera supplies.
+
+    Args:
+        depth: ``(H, W)`` z-depth in metres; 0 or NaN where the camera has no reading.
+        intrinsics: ``(fx, fy, cx, cy)`` in pixels, or ``K (3, 3)`` (:func:`camera_matrix`).
+        T_ws_cam: the camera in the workspace frame, ``(x, y, z, qx, qy, qz, qw)`` or
+            ``(4, 4)``, OpenCV camera axes: x right, y down, z along the view
+            (:func:`camera_pose_matrix`).
+        rng: random generator for the resampling (default: ``default_rng(seed)``).
+        seed: seed of the default generator.
+        workspace, num_points, table_margin, correct_scale: as for :func:`point_cloud`.
+        min_points: fewest distinct object points accepted (:data:`MIN_OBJECT_POINTS`).
+
+    Returns:
+        ``(num_points, 3)`` float32 in F_S.
+
+    Raises:
+        ValueError: a depth image, intrinsics or pose of the wrong shape or values.
+        EmptyCloudError: nothing above the table in view.
+        TooFewPointsError: fewer than ``min_points`` object points in view.
+    """
+    if rng is None:
+        rng = np.random.default_rng(seed)
+    d = np.asarray(depth)
+    if d.ndim != 2 or min(d.shape) < 2:
+        raise ValueError(f"depth must be an (H, W) image, got shape {d.shape}")
+    if not (np.issubdtype(d.dtype, np.floating) or np.issubdtype(d.dtype, np.integer)):
+        raise ValueError(f"depth must hold numbers, got dtype {d.dtype}")
+    d = d.astype(np.float64)
+    valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        raise EmptyCloudError("the depth image holds no reading (every pixel is 0, negative or "
+                              "NaN)")
+    if (np.isfinite(d) & (d < 0)).any():
+        raise ValueError("depth holds negative values; mark missing readings with 0 or NaN")
+    far = float(np.median(d[valid]))
+    if far > 20.0:
+        raise ValueError(f"depth is in metres, but its median reading is {far:.0f}: "
+                         "millimetres? divide by 1000 (a 16-bit PNG is read as millimetres)")
+    K = camera_matrix(intrinsics)
+    h, w = d.shape
+    if not (0 <= K[0, 2] <= w - 1 and 0 <= K[1, 2] <= h - 1):
+        raise ValueError(f"the principal point (cx, cy) = ({K[0, 2]}, {K[1, 2]}) lies outside "
+                         f"the {w} x {h} depth image; are the intrinsics those of this image?")
+    T = camera_pose_matrix(T_ws_cam)
+    if not T[2, 3] > workspace.table_height:
+        raise ValueError(f"the camera (z = {T[2, 3]:.3f} m) must be above the table top "
+                         f"(z = {workspace.table_height} m in the workspace frame)")
+    return point_cloud(np.where(valid, d, 0.0), K, T, rng, workspace=workspace,
+                       num_points=num_points, table_margin=table_margin,
+                       correct_scale=correct_scale, min_points=min_points)
+
+
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = b"PK\x03\x04"
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _read_npy(path: Path, what: str) -> np.ndarray:
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head.startswith(_ZIP_MAGIC):
+        raise ValueError(f"{path} is an .npz archive, not a .npy array; save the {what} alone "
+                         "with numpy.save")
+    if not head.startswith(_NPY_MAGIC):
+        raise ValueError(f"{path} is not a .npy array (numpy.save's format)")
+    try:
+        a = np.load(path, allow_pickle=False)
+    except ValueError as err:
+        raise ValueError(f"{path} holds Python objects, not an array of numbers") from err
+    if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
+        raise ValueError(f"{path} holds an array of dtype {a.dtype}, not numbers")
+    return a
+
+
+def read_cloud(path: Any) -> np.ndarray:
+    """A point cloud ``(N, 3)`` from a ``.npy`` file (``numpy.save``), as float64."""
+    path = Path(path)
+    a = _read_npy(path, "point cloud")
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{path} holds an array of shape {a.shape}; a point cloud is (N, 3)")
+    return a.astype(np.float64)
+
+
+def read_depth(path: Any) -> np.ndarray:
+    """A depth image ``(H, W)`` in metres: a ``.npy`` array in metres, or a 16-bit PNG in mm.
+
+    A PNG's 0 (no reading) stays 0.
+    """
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head.startswith(_PNG_MAGIC):
+        from PIL import Image
+
+        with Image.open(path) as im:
+            mode = im.mode
+            a = np.asarray(im)
+        if mode not in ("I;16", "I;16B", "I;16L", "I") or a.ndim != 2:
+            raise ValueError(f"{path} is a PNG of mode {mode!r}; a depth PNG is one 16-bit "
+                             "channel in millimetres")
+        return a.astype(np.float64) / 1000.0
+    a = _read_npy(path, "depth image")
+    if a.ndim != 2:
+        raise ValueError(f"{path} holds an array of shape {a.shape}; a depth image is (H, W)")
+    return a.astype(np.float64)
 
 
 def check_point_cloud(P: Any, workspace: Workspace = _WORKSPACE, margin: float = 0.05, *,

@@ -1,7 +1,9 @@
 """Where dataset shards are simulated: this process, local processes, or a Ray cluster.
 
 Every executor has ``run_shards(config, proposal, shards, root)``, an iterator that yields each
-shard index once its file is written (in completion order). Workers keep one
+shard index once its file is written (in completion order), and may have ``start()``, which
+:func:`~sbi_grasp.data.generate.simulate` calls before it writes anything (the Ray executor
+connects to its cluster there). Workers keep one
 :class:`~sbi_grasp.data.generate.SceneSimulator` (and its pybullet world) alive between scenes.
 Shards are written by the workers themselves under ``root``, which must therefore be a folder
 every worker can reach (a shared file system on a cluster).
@@ -91,15 +93,27 @@ class RayExecutor:
         self.address = address
         self.workers = workers
 
+    def start(self) -> None:
+        """Join (or, for ``"local"``, start) the cluster; ``ConnectionError`` when none answers."""
+        ray = self.ray
+        if ray.is_initialized():
+            return
+        if self.address == "local":
+            ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
+            return
+        _probe(self.address)
+        try:
+            ray.init(address=self.address, log_to_driver=False)
+        except ConnectionError as err:
+            raise ConnectionError(f"no Ray cluster answers at address {self.address!r} "
+                                  f"({' '.join(str(err).split())}); start one with `ray start "
+                                  "--head`, or pass 'local' to start one in this process") from err
+
     def run_shards(self, config, proposal, shards: Sequence[int], root: Path) -> Iterator[int]:
         if not shards:
             return
         ray = self.ray
-        if not ray.is_initialized():
-            if self.address == "local":
-                ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False)
-            else:
-                ray.init(address=self.address, log_to_driver=False)
+        self.start()
         workers = self.workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         workers = min(workers, len(shards))
 
@@ -126,6 +140,23 @@ class RayExecutor:
                 running[actor.run.remote(queue.pop(0), str(root))] = actor
         for actor in actors:
             ray.kill(actor)
+
+
+def _probe(address: str, timeout: float = 5.0) -> None:
+    """``ConnectionError`` unless ``host:port`` (or ``ray://host:port``) accepts a connection
+    (Ray itself retries an unreachable address for minutes)."""
+    import socket
+
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit():
+        return  # "auto" or a name Ray resolves itself
+    try:
+        socket.create_connection((host or "localhost", int(port)), timeout=timeout).close()
+    except OSError as err:
+        raise ConnectionError(f"no Ray cluster answers at address {address!r} ({err}); start "
+                              "one with `ray start --head`, or pass 'local' to start one in "
+                              "this process") from err
 
 
 def executor_from_options(workers: int = 1, ray_address: str | None = None):

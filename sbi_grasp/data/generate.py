@@ -6,7 +6,7 @@ alone, and a run spread over many workers equals a serial one.
 
 One scene:
 
-1. z ~ p(z): a packed scene is built and settled (``sim/scene.py``);
+1. z ~ p(z): a packed or pile scene is built and settled (``sim/scene.py``);
 2. I ~ p(I | z, T_WC): a viewpoint is sampled and a noisy depth image rendered (``sim/camera.py``);
 3. P = f(I, T_WC, K): the 2048-point cloud in F_S (``perception.py``);
 4. occupancy queries and their labels from the posed collision meshes;
@@ -27,9 +27,10 @@ import numpy as np
 
 from sbi_grasp.data.proposals import Proposal, proposal_from_name
 from sbi_grasp.data.shards import read_shard, shard_is_valid, shard_path, write_shard
+from sbi_grasp.perception import EmptyCloudError
 
 __all__ = ["SimulationConfig", "SceneSimulator", "scene_rng", "simulate", "load_dataset",
-           "DatasetMismatchError"]
+           "check_objects", "DatasetMismatchError"]
 
 _MAX_SCENE_RETRIES = 20
 
@@ -55,6 +56,7 @@ class SimulationConfig:
         occupancy_uniform, occupancy_surface: occupancy queries per scene.
         scenes_per_shard: scenes in each shard file.
         depth_noise: ``dex`` (GIGA's model) or ``none``.
+        scenario: scene layout, ``packed`` or ``pile`` (:func:`sbi_grasp.sim.scene.build_scene`).
     """
 
     scenes: int = 8
@@ -68,6 +70,7 @@ class SimulationConfig:
     occupancy_surface: int = 2048
     scenes_per_shard: int = 4
     depth_noise: str = "dex"
+    scenario: str = "packed"
 
     def __post_init__(self) -> None:
         if self.scenes < 1:
@@ -82,6 +85,9 @@ class SimulationConfig:
             raise ValueError(f"depth_noise must be 'dex' or 'none', got {self.depth_noise!r}")
         if self.split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
+        from sbi_grasp.sim.scene import check_scenario
+
+        check_scenario(self.scenario)
 
     @property
     def num_shards(self) -> int:
@@ -126,7 +132,8 @@ class SceneSimulator:
         from sbi_grasp.sim.scene import build_scene
 
         self.world.reset()
-        scene = build_scene(self.world, self.objects, rng, n_objects=self.config.n_objects)
+        scene = build_scene(self.world, self.objects, rng, n_objects=self.config.n_objects,
+                            scenario=self.config.scenario)
         T_world_cam = sample_viewpoint(rng)
         depth = render_depth(self.world, self.intrinsics, T_world_cam)
         depth = self.noise.apply(depth, np.random.default_rng(scene.latent.noise_seed))
@@ -142,10 +149,8 @@ class SceneSimulator:
             rng = scene_rng(cfg.seed, index, attempt)
             try:
                 scene, points, T_world_cam = self.observe(rng)
-            except ValueError as err:  # no object visible or no object placed: redraw the scene
-                if "no points" in str(err) or "no object" in str(err):
-                    continue
-                raise
+            except EmptyCloudError:  # no object in view (or none placed): redraw the scene
+                continue
             break
         else:
             raise RuntimeError(f"scene {index}: no observable scene in {_MAX_SCENE_RETRIES} draws")
@@ -178,11 +183,34 @@ class SceneSimulator:
                            attrs={"config": self.config.to_dict()})
 
 
-def _write_manifest(root: Path, config: SimulationConfig, proposal: Proposal) -> None:
+def check_objects(config: SimulationConfig) -> None:
+    """Refuse an object set that cannot make scenes: a missing or empty folder, a URDF that
+    does not parse, a collision mesh that does not load (the errors name the file)."""
+    from sbi_grasp.sim.assets import object_set
+
+    for spec in object_set(config.objects, split=config.split).objects:
+        spec.load_collision_parts()
+
+
+def _holds_shards(root: Path) -> bool:
+    return any(root.glob("shard-*.h5"))
+
+
+def _write_manifest(root: Path, config: SimulationConfig, proposal: Proposal) -> bool:
+    """Write ``dataset.json``, or check the one there; returns whether it was (re)written.
+
+    A manifest beside which no shard was ever written (a run that failed before its first
+    shard) is replaced by the new configuration.
+    """
     manifest = {"config": config.to_dict(), "proposal": getattr(proposal, "name", "custom")}
     path = root / "dataset.json"
-    if path.exists():
-        old = json.loads(path.read_text())
+    if path.exists() and _holds_shards(root):
+        try:
+            old = json.loads(path.read_text())
+        except ValueError as err:
+            raise DatasetMismatchError(f"{path} is not a dataset manifest ({err}); choose "
+                                       "another --out or delete it") from err
+        old["config"].setdefault("scenario", "packed")  # a manifest without it is packed
         if old != manifest:
             diffs = sorted(k for k in set(old["config"]) | set(manifest["config"])
                            if old["config"].get(k) != manifest["config"].get(k))
@@ -191,10 +219,11 @@ def _write_manifest(root: Path, config: SimulationConfig, proposal: Proposal) ->
             raise DatasetMismatchError(
                 f"{root} already holds a dataset made with another configuration (differs in "
                 f"{diffs}); choose another --out or delete it")
-        return
+        return False
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(manifest, indent=2))
     os.replace(tmp, path)
+    return True
 
 
 def simulate(config: SimulationConfig, out: str | Path, *, proposal: Proposal | None = None,
@@ -217,18 +246,31 @@ def simulate(config: SimulationConfig, out: str | Path, *, proposal: Proposal | 
     from sbi_grasp.data.executors import SerialExecutor
 
     root = Path(out)
-    root.mkdir(parents=True, exist_ok=True)
+    if root.exists() and not root.is_dir():
+        raise NotADirectoryError(f"{root} is a file, not a folder for the dataset")
     proposal = proposal or proposal_from_name(config.proposal)
-    _write_manifest(root, config, proposal)
-    for stale in root.glob("*.tmp"):
-        stale.unlink()
-    todo = [k for k in range(config.num_shards) if not shard_is_valid(shard_path(root, k))]
     executor = executor or SerialExecutor()
-    done_scenes = config.scenes - sum(len(config.shard_scenes(k)) for k in todo)
-    with tqdm(total=config.scenes, initial=done_scenes, unit="scene", disable=not progress,
-              desc=f"simulate {root.parent.name}/{root.name}") as bar:
-        for k in executor.run_shards(config, proposal, todo, root):
-            bar.update(len(config.shard_scenes(k)))
+    # Everything that can be checked up front is, before anything is written.
+    check_objects(config)
+    start = getattr(executor, "start", None)
+    if start is not None:
+        start()
+    root.mkdir(parents=True, exist_ok=True)
+    wrote_manifest = _write_manifest(root, config, proposal)
+    try:
+        for stale in root.glob("*.tmp"):
+            stale.unlink()
+        todo = [k for k in range(config.num_shards) if not shard_is_valid(shard_path(root, k))]
+        done_scenes = config.scenes - sum(len(config.shard_scenes(k)) for k in todo)
+        with tqdm(total=config.scenes, initial=done_scenes, unit="scene", disable=not progress,
+                  desc=f"simulate {out}") as bar:
+            for k in executor.run_shards(config, proposal, todo, root):
+                bar.update(len(config.shard_scenes(k)))
+    except BaseException:
+        # A run that failed before its first shard leaves no manifest behind.
+        if wrote_manifest and not _holds_shards(root):
+            (root / "dataset.json").unlink(missing_ok=True)
+        raise
     return root
 
 

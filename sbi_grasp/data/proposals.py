@@ -3,8 +3,13 @@
 A proposal is any picklable object with ``sample(points, n, rng) -> (n, 7)`` grasps for a scene
 whose observation is ``points`` (the 2048-point cloud in F_S). Round 0 of the paper's
 data-generating process (eq. 20) is a prior; later rounds plug in the previous round's posterior
-(``inference.snre.PosteriorProposal``). Every proposal returns grasps inside the workspace with
-unit quaternions (scalar-last).
+(``inference.snre.RunProposal``). Every proposal returns grasps inside the workspace with unit
+quaternions (scalar-last).
+
+"Uniform", for a proposal or a planner's candidates, means one thing throughout the package:
+positions uniform over the part of the workspace cube above the table (:func:`uniform_positions`,
+``z ≥ table_height``; below it the hand would be inside the table) and orientations uniform (on
+S³, or the yaw on S¹ for top-down grasps).
 """
 
 from __future__ import annotations
@@ -15,7 +20,8 @@ import numpy as np
 
 from sbi_grasp.geometry import Workspace, random_quat, yaw_to_quat
 
-__all__ = ["Proposal", "UniformProposal", "TopDownProposal", "proposal_from_name"]
+__all__ = ["Proposal", "UniformProposal", "TopDownProposal", "proposal_from_name",
+           "uniform_positions"]
 
 
 @runtime_checkable
@@ -27,6 +33,14 @@ class Proposal(Protocol):
         ...
 
 
+def uniform_positions(n: int, rng: np.random.Generator,
+                      workspace: Workspace | None = None) -> np.ndarray:
+    """``(n, 3)`` positions uniform over the workspace above the table:
+    ``[0, l]² × [table_height, l]``."""
+    ws = workspace or Workspace()
+    return rng.uniform([0.0, 0.0, ws.table_height], [ws.size] * 3, size=(n, 3))
+
+
 class UniformProposal:
     """x uniform in the workspace above the table, q uniform on S³ (the paper's "uniform prior")."""
 
@@ -36,8 +50,7 @@ class UniformProposal:
         self.workspace = workspace or Workspace()
 
     def sample(self, points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        ws = self.workspace
-        x = rng.uniform([0.0, 0.0, ws.table_height], [ws.size] * 3, size=(n, 3))
+        x = uniform_positions(n, rng, self.workspace)
         return np.concatenate([x, random_quat(n, rng)], -1)
 
 
@@ -50,8 +63,7 @@ class TopDownProposal:
         self.workspace = workspace or Workspace()
 
     def sample(self, points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        ws = self.workspace
-        x = rng.uniform([0.0, 0.0, ws.table_height], [ws.size] * 3, size=(n, 3))
+        x = uniform_positions(n, rng, self.workspace)
         th = rng.uniform(0, 2 * np.pi, n)
         q = yaw_to_quat(np.stack([np.cos(th), np.sin(th)], -1))
         return np.concatenate([x, q], -1)

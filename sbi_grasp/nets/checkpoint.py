@@ -3,9 +3,16 @@
 A checkpoint is a ``torch.save`` of a dictionary of plain types only, so that it loads with
 ``torch.load(..., weights_only=True)``:
 
-``{"format": "sbi_grasp.checkpoint/1", "kind": <module class name>, "config": <dataclass as a
+``{"format": "sbi_grasp.checkpoint/2", "kind": <module class name>, "config": <dataclass as a
 dict>, "state_dict": <name → tensor>, "extra": <plain dict or None>, "versions": {"sbi_grasp",
-"torch", "python"}}``.
+"torch", "python"}, "sha256": <hex digest>}``.
+
+``sha256`` is the SHA-256 of every other entry (:func:`payload_digest`: keys in sorted order,
+each tensor by dtype, shape and bytes), checked on load: a flipped byte in the tensors or the
+configuration is refused with :class:`CheckpointError`, as is a truncated file or one that is
+not a checkpoint; every error names the file. Format ``sbi_grasp.checkpoint/1`` is the same
+dictionary without ``sha256``: such files load unverified, and :func:`upgrade_checkpoint`
+rewrites one as format 2 with its tensors unchanged.
 
 Writes are atomic: the file is written under a temporary name in the target directory, flushed
 to disk and moved into place with ``os.replace``; a reader never sees half a checkpoint.
@@ -14,6 +21,7 @@ to disk and moved into place with ``os.replace``; a reader never sees half a che
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import platform
 import tempfile
@@ -29,9 +37,16 @@ from torch import nn
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
 from sbi_grasp.nets.ratio import RatioConfig, RatioEnsemble, RatioEnsembleConfig, RatioEstimator
 
-__all__ = ["FORMAT", "save_checkpoint", "load_checkpoint", "config_to_dict", "config_from_dict"]
+__all__ = ["FORMAT", "LEGACY_FORMAT", "CheckpointError", "save_checkpoint", "load_checkpoint",
+           "upgrade_checkpoint", "payload_digest", "config_to_dict", "config_from_dict"]
 
-FORMAT = "sbi_grasp.checkpoint/1"
+FORMAT = "sbi_grasp.checkpoint/2"
+#: The format before checksums: loads unverified; :func:`upgrade_checkpoint` rewrites it.
+LEGACY_FORMAT = "sbi_grasp.checkpoint/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be read, fails its checksum, or holds the wrong network."""
 
 #: kind → (module class, configuration class, builder from a configuration). Builders pass a
 #: seed so that building (before the stored state overwrites the parameters) leaves the global
@@ -142,20 +157,54 @@ def save_checkpoint(path: str | os.PathLike, module: nn.Module, config: Any,
     if extra is not None:
         _check_plain(extra, "extra")
     payload = {
-        "format": FORMAT,
         "kind": kind,
         "config": config_to_dict(config),
         "state_dict": {k: v.detach().cpu().clone() for k, v in module.state_dict().items()},
         "extra": extra,
         "versions": _versions(),
     }
-    path = Path(path)
+    return _write(Path(path), payload)
+
+
+def payload_digest(payload: dict[str, Any]) -> str:
+    """SHA-256 (hex) of a checkpoint's entries other than ``sha256`` itself."""
+    digest = hashlib.sha256()
+    _feed(digest, {k: v for k, v in payload.items() if k != "sha256"})
+    return digest.hexdigest()
+
+
+def _feed(digest: Any, value: Any) -> None:
+    """Update ``digest`` with an unambiguous encoding of a plain value (type-tagged)."""
+    if isinstance(value, torch.Tensor):
+        t = value.detach().cpu().contiguous()
+        digest.update(f"T{t.dtype}{tuple(t.shape)}:".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}:".encode())
+        for k in sorted(value, key=lambda k: (type(k).__name__, str(k))):
+            _feed(digest, k)
+            _feed(digest, value[k])
+    elif isinstance(value, list | tuple):
+        digest.update(f"{type(value).__name__[0]}{len(value)}:".encode())
+        for v in value:
+            _feed(digest, v)
+    else:
+        text = repr(value).encode()
+        digest.update(f"{type(value).__name__}{len(text)}:".encode() + text)
+
+
+def _write(path: Path, payload: dict[str, Any]) -> Path:
+    """Add format and digest to ``payload`` and write it to ``path`` atomically."""
+    payload = {**{k: v for k, v in payload.items() if k not in ("format", "sha256")},
+               "format": FORMAT}
+    payload["sha256"] = payload_digest(payload)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp's 0o600 would hide a shared model from other users
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -191,24 +240,75 @@ def load_checkpoint(path: str | os.PathLike, expected_config: Any = None, *,
 
     Returns:
         ``(module, config, extra)`` with the module in eval mode.
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        CheckpointError: a file that cannot be read, fails its SHA-256, or holds another kind
+            or configuration than expected; the message names the file.
     """
-    payload = torch.load(path, map_location=map_location, weights_only=True)
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
-        raise ValueError(f"{path} is not an sbi_grasp checkpoint (format {FORMAT!r})")
-    stored_kind = payload["kind"]
+    path = Path(path)
+    payload = _read(path, map_location)
+    stored_kind = payload.get("kind")
     if stored_kind not in _KINDS:
-        raise ValueError(f"{path} holds an unknown kind {stored_kind!r}")
+        raise CheckpointError(f"{path} holds an unknown kind {stored_kind!r}; known kinds: "
+                              f"{list(_KINDS)}")
     _, config_cls, build = _KINDS[stored_kind]
     if kind is not None and kind != stored_kind:
-        raise ValueError(f"{path} holds a {stored_kind}, expected a {kind}")
+        raise CheckpointError(f"{path} holds a {stored_kind}, expected a {kind}")
     if expected_config is not None and not isinstance(expected_config, config_cls):
-        raise ValueError(f"{path} holds a {stored_kind} configured by a {config_cls.__name__}, "
-                         f"but the expected configuration is a {type(expected_config).__name__}")
-    config = config_from_dict(config_cls, payload["config"])
+        raise CheckpointError(f"{path} holds a {stored_kind} configured by a "
+                              f"{config_cls.__name__}, but the expected configuration is a "
+                              f"{type(expected_config).__name__}")
+    try:
+        config = config_from_dict(config_cls, payload["config"])
+    except (KeyError, TypeError, ValueError) as err:
+        raise CheckpointError(f"{path}: cannot rebuild its {config_cls.__name__}: {err}") from err
     if expected_config is not None and config != expected_config:
-        raise ValueError(f"{path}: stored configuration differs from the expected one in "
-                         f"{_differing(config, expected_config)}")
+        raise CheckpointError(f"{path}: stored configuration differs from the expected one in "
+                              f"{_differing(config, expected_config)}")
     module = build(config)
-    module.load_state_dict(payload["state_dict"], strict=True)
+    try:
+        module.load_state_dict(payload["state_dict"], strict=True)
+    except (KeyError, RuntimeError) as err:
+        raise CheckpointError(f"{path}: its tensors do not fit a {stored_kind} of the stored "
+                              f"configuration: {' '.join(str(err).split())}") from err
     module.eval()
     return module, config, payload.get("extra")
+
+
+def _read(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """The verified payload of the checkpoint at ``path`` (``weights_only=True``)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} not found")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # torch raises RuntimeError, pickle and zip errors alike
+        raise CheckpointError(f"cannot read checkpoint {path} (truncated or not a torch file?): "
+                              f"{' '.join(str(err).split())}") from err
+    if not isinstance(payload, dict) or payload.get("format") not in (FORMAT, LEGACY_FORMAT):
+        raise CheckpointError(f"{path} is not an sbi_grasp checkpoint (format {FORMAT!r})")
+    if payload["format"] == FORMAT:
+        stored = payload.get("sha256")
+        if not isinstance(stored, str) or payload_digest(payload) != stored:
+            raise CheckpointError(f"checkpoint {path} is corrupted: its content does not match "
+                                  "its SHA-256; restore or retrain it")
+    missing = sorted({"kind", "config", "state_dict"} - set(payload))
+    if missing:
+        raise CheckpointError(f"{path} lacks the entries {missing}")
+    return payload
+
+
+def upgrade_checkpoint(path: str | os.PathLike) -> Path:
+    """Rewrite a checkpoint of format ``sbi_grasp.checkpoint/1`` as the current format.
+
+    Every entry (tensors, configuration, extra, recorded versions) is kept as it is; the file
+    gains its SHA-256. A file already in the current format is left untouched.
+
+    Returns:
+        The path.
+    """
+    path = Path(path)
+    payload = _read(path)
+    if payload["format"] != FORMAT:
+        _write(path, payload)
+    return path

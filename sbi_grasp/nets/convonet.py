@@ -30,7 +30,8 @@ linear projection of ``ψ``:  ``n_0 = W_p p``,  ``n_{k+1} = block_k(n_k + W_k ψ
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -55,6 +56,7 @@ __all__ = [
     "BoundOccupancy",
     "check_points",
     "check_queries",
+    "seeded_init",
 ]
 
 #: Which coordinates (of x, y, z) span each feature plane, as (column axis, row axis).
@@ -268,6 +270,17 @@ def sample_plane_features(planes: Planes, x: Tensor, *, workspace_size: float, p
     return out.reshape(*lead, planes.channels)
 
 
+@contextmanager
+def seeded_init(seed: int | None) -> Iterator[None]:
+    """Parameters created inside are drawn from ``torch.manual_seed(seed)`` within
+    ``torch.random.fork_rng``, so the caller's global RNG state is left untouched; with
+    ``seed=None`` they are drawn from the global RNG as usual."""
+    with torch.random.fork_rng(devices=[], enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(seed)
+        yield
+
+
 class ResnetBlockFC(nn.Module):
     """Fully connected residual block ``x → s(x) + W_1 relu(W_0 relu(x))`` on ``(*, size_in)``."""
 
@@ -393,8 +406,7 @@ class ConvOccupancyNet(nn.Module):
 
     Args:
         config: network sizes; the defaults when ``None``.
-        seed: when given, the parameters are initialised from ``torch.manual_seed(seed)`` inside
-            ``torch.random.fork_rng`` (the caller's global RNG state is left untouched).
+        seed: initialises the parameters under :func:`seeded_init` when given.
     """
 
     def __init__(self, config: ConvONetConfig | None = None, seed: int | None = None):
@@ -402,9 +414,7 @@ class ConvOccupancyNet(nn.Module):
         self.config = ConvONetConfig() if config is None else config
         if not isinstance(self.config, ConvONetConfig):
             raise TypeError(f"config must be a ConvONetConfig, got {type(config).__name__}")
-        with torch.random.fork_rng(devices=[], enabled=seed is not None):
-            if seed is not None:
-                torch.manual_seed(seed)
+        with seeded_init(seed):
             self.encoder = LocalPoolPointNet(self.config)
             self.decoder = OccupancyDecoder(self.config)
 
@@ -515,7 +525,7 @@ class BoundOccupancy:
         x = x.to(self._dtype)
         N = x.shape[0]
         u = normalize_coordinates(x, self.workspace_size, self.padding)
-        # A contiguous grid: grid_sample ran 5x slower on the transposed view.
+        # A contiguous grid: grid_sample is much slower on the transposed view (BENCHMARKS.md).
         grid = (2.0 * u[:, self._columns] - 1.0).reshape(N, 3, 1, 2).transpose(0, 1).contiguous()
         psi = F.grid_sample(self._planes, grid, mode="bilinear", padding_mode="border",
                             align_corners=False).sum(0).reshape(-1, N).t().contiguous()

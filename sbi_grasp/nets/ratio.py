@@ -57,6 +57,7 @@ from sbi_grasp.nets.convonet import (
     _to_scene_batch,
     normalize_coordinates,
     plane_columns,
+    seeded_init,
 )
 
 __all__ = [
@@ -66,7 +67,8 @@ __all__ = [
     "RatioEstimator",
     "RatioEnsemble",
     "BoundRatios",
-    "check_grasps",
+    "check_ratio_grasps",
+    "check_ratio_planes",
     "check_outcomes",
 ]
 
@@ -177,8 +179,8 @@ class RatioEnsembleConfig:
                              f"got {self.n_members!r}")
 
 
-def check_grasps(h: Tensor, dof: int, workspace_size: float, margin: float = POINT_MARGIN,
-                 name: str = "grasps") -> None:
+def check_ratio_grasps(h: Tensor, dof: int, workspace_size: float,
+                       margin: float = POINT_MARGIN, name: str = "grasps") -> None:
     """Raise ``ValueError`` unless ``h: (*, 7)`` (6-DoF) or ``(*, 5)`` (4-DoF) is finite, its
     positions within the workspace widened by ``margin`` and its orientations unit within 1e-3.
     ``TypeError`` unless a float tensor."""
@@ -350,6 +352,202 @@ def _psi(raw: Tensor, centre: Tensor) -> Tensor:
     return point.reshape(P, Bp, -1, L).sum(0).transpose(1, 2).reshape(Bp * L, -1)
 
 
+
+def _local_dim(cfg: RatioConfig) -> int:
+    """Width of the flattened local features: ``n_planes * k3 * r_out²`` (two stride-2 convs)."""
+    r_out = math.ceil(math.ceil(cfg.crop_resolution / 2) / 2)
+    return len(cfg.planes) * cfg.conv_channels[2] * r_out * r_out
+
+
+def check_ratio_planes(cfg: RatioConfig, planes: Planes) -> None:
+    """``TypeError`` unless ``planes`` are :class:`Planes`; ``ValueError`` unless the planes that
+    ``cfg`` uses have shape ``(B, feature_dim, R, R)``."""
+    if not isinstance(planes, Planes):
+        raise TypeError(f"planes must be Planes (from ConvOccupancyNet.encode), "
+                        f"got {type(planes).__name__}")
+    c = cfg.feature_dim
+    for name in cfg.planes:
+        p = planes.get(name)
+        if p.ndim != 4 or p.shape[1] != c or p.shape[0] != planes.batch_size:
+            raise ValueError(f"plane {name} must have shape (B, {c}, R, R); "
+                             f"got {tuple(p.shape)}")
+
+
+def _check_occupancy_features(cfg: RatioConfig, psi: Tensor, lead: tuple[int, ...]) -> None:
+    if tuple(psi.shape) != (*lead, cfg.feature_dim):
+        raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
+                         f"; got {tuple(psi.shape)}")
+
+
+def _grasp_inputs(cfg: RatioConfig, h3: Tensor, stacked: Tensor | None, psi: Tensor | None,
+                  dtype: torch.dtype) -> GraspInputs:
+    """:class:`GraspInputs` of grasps arranged per scene, ``h3: (Bp, L, G)``.
+
+    ``stacked``: the used planes as :func:`_stack_planes` stacks them, read for ψ unless
+    ``psi``, a precomputed ψ of the ``Bp * L`` grasps (any shape ending in ``c``), is given.
+    """
+    h3 = h3.to(dtype)
+    geo = _grasp_geometry(cfg, h3)
+    psi = _psi(stacked, geo.centre) if psi is None else psi.to(dtype).reshape(-1, cfg.feature_dim)
+    pos = 2.0 * h3[..., :3] / cfg.workspace_size - 1.0
+    grasp = torch.cat([pos, geo.orient], -1).flatten(0, 1)
+    r = cfg.crop_resolution
+    grids = geo.grids.reshape(len(cfg.planes) * h3.shape[0], h3.shape[1] * r, r, 2)
+    return GraspInputs(grids, psi, grasp, tuple(h3.shape[:2]))
+
+
+# The forward pass. ``n`` members with one configuration run as one network: their weights are
+# stacked (:func:`_stack_convs`, :func:`_stack_head`), the first convolution is applied to the
+# planes (:func:`_project_planes`), and :func:`_member_logits` evaluates every member on the
+# same grasps. A single estimator is the case ``n = 1``; an ensemble stacks its members' weights
+# on every call (differentiable in them), :class:`BoundRatios` once (as constants).
+
+
+class _ConvStack(NamedTuple):
+    """The two 3x3 convolutions of ``n`` members as grouped ones, a group per (plane, member):
+    ``[(weight, bias)]`` per layer, channels in (plane, member, channel) order."""
+
+    layers: list[tuple[Tensor, Tensor]]
+    groups: int
+
+
+class _HeadStack(NamedTuple):
+    """The fully connected layers of ``n`` members for batched matrix products.
+
+    The first layer is split: its local-feature columns differ per member,
+    ``w_local: (n, local_dim, h1)``; its columns for ``[ψ, grasp, s]`` read inputs shared by all
+    members, ``w_shared: (shared_in, n * h1)``, one product for all. ``bias: (n, 1, h1)``;
+    ``layers``: the later layers as ``(weight (n, in, out), bias (n, 1, out))``.
+    """
+
+    w_local: Tensor
+    w_shared: Tensor
+    bias: Tensor
+    layers: list[tuple[Tensor, Tensor]]
+
+
+def _stack_convs(members: Sequence[RatioEstimator]) -> _ConvStack:
+    n_planes = len(members[0].config.planes)
+    layers = []
+    for convs in zip(*(m.conv_layers for m in members), strict=True):
+        weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
+                            for j in range(n_planes) for c in convs], 0)
+        bias = torch.cat([c.bias.chunk(n_planes, 0)[j] for j in range(n_planes) for c in convs], 0)
+        layers.append((weight, bias))
+    return _ConvStack(layers, n_planes * len(members))
+
+
+def _stack_head(members: Sequence[RatioEstimator]) -> _HeadStack:
+    n, d = len(members), _local_dim(members[0].config)
+    linears = [m.linear_layers for m in members]
+    w1 = torch.stack([lin[0].weight for lin in linears])  # (n, h1, local_dim + shared_in)
+    return _HeadStack(
+        w1[..., :d].transpose(1, 2).contiguous(),
+        w1[..., d:].reshape(n * w1.shape[1], -1).t().contiguous(),
+        torch.stack([lin[0].bias for lin in linears]).unsqueeze(1),
+        [(torch.stack([lin[i].weight for lin in linears]).transpose(1, 2).contiguous(),
+          torch.stack([lin[i].bias for lin in linears]).unsqueeze(1))
+         for i in range(1, len(linears[0]))])
+
+
+def _project_planes(members: Sequence[RatioEstimator], planes: Planes,
+                    dtype: torch.dtype) -> Tensor:
+    """Every member's first (1x1) convolution on each used plane: ``(n_planes * Bp, n * k1, R,
+    R)``, planes stacked on the batch like :func:`_stack_planes`, members on the channels."""
+    names = members[0].config.planes
+    n_planes = len(names)
+    stacked = torch.cat([planes.get(p).to(dtype) for p in names], 1)  # (Bp, n_planes * c, R, R)
+    out = []
+    for m in members:
+        projected = F.conv2d(stacked, m.project.weight, m.project.bias, groups=n_planes)
+        out.append(torch.cat(projected.chunk(n_planes, 1), 0))
+    return torch.cat(out, 1)
+
+
+def _local_features(convs: _ConvStack, projected: Tensor, grids: Tensor, n_planes: int,
+                    r: int) -> Tensor:
+    """Local features Ψ of ``n`` members: windows of the projected planes, ReLU, then the two
+    3x3 convolutions with ReLUs, flattened → ``(n, N, local_dim)``."""
+    n = convs.groups // n_planes
+    # One resampling for all planes and members, one grouped convolution per layer. In-place
+    # ReLUs: no backward of the resampling or of conv2d needs its output.
+    x = _sample_windows(projected, grids, n_planes, r).relu_()
+    for weight, bias in convs.layers:
+        x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=convs.groups).relu_()
+    N = x.shape[0]
+    return x.reshape(N, n_planes, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
+
+
+def _head(head: _HeadStack, local: Tensor, shared: Tensor) -> Tensor:
+    """Logits ``(n, N)`` of local features ``(n, N, local_dim)`` and the members' common inputs
+    ``shared = [ψ, grasp, 2 S - 1]: (N, shared_in)``."""
+    n, N = local.shape[:2]
+    z = torch.baddbmm(head.bias, local, head.w_local)
+    z = z + (shared @ head.w_shared).reshape(N, n, -1).transpose(0, 1)
+    for weight, bias in head.layers:
+        z = torch.baddbmm(bias, z.relu_(), weight)  # in place: baddbmm keeps its inputs only
+    return z.squeeze(-1)
+
+
+def _outcome_column(S: Tensor, dtype: torch.dtype) -> Tensor:
+    """Outcomes of ``N`` grasps as the network reads them, ``2 S - 1: (N, 1)``."""
+    return 2.0 * S.reshape(-1, 1).to(dtype) - 1.0
+
+
+class _Fused:
+    """Members with one configuration bound to the planes of ``Bp`` scenes, run as one network.
+
+    Holds the projected planes, the raw planes (for ψ) and the stacked weights; differentiable
+    in the members' parameters unless built under ``torch.no_grad()``.
+    """
+
+    def __init__(self, members: Sequence[RatioEstimator], planes: Planes) -> None:
+        self.config = cfg = members[0].config
+        self.dtype = members[0].dtype
+        self.n = len(members)
+        self.projected = _project_planes(members, planes, self.dtype)
+        self.raw = _stack_planes(planes, cfg.planes, self.dtype)
+        self.convs = _stack_convs(members)
+        self.head = _stack_head(members)
+
+    def member_logits(self, h3: Tensor, S3: Tensor, psi3: Tensor | None = None) -> Tensor:
+        """``log r_i`` of grasps ``h3: (Bp, l, G)`` with outcomes ``S3: (Bp, l)`` →
+        ``(n, Bp, l)``; ``psi3``: optional precomputed ψ ``(Bp, l, c)``."""
+        cfg = self.config
+        inputs = _grasp_inputs(cfg, h3, self.raw, psi3, self.dtype)
+        local = _local_features(self.convs, self.projected, inputs.grids, len(cfg.planes),
+                                cfg.crop_resolution)
+        shared = torch.cat([inputs.psi, inputs.grasp, _outcome_column(S3, local.dtype)], -1)
+        return _head(self.head, local, shared).reshape(self.n, *inputs.shape)
+
+    def chunked(self, h3: Tensor, S3: Tensor, psi3: Tensor | None, chunk_size: int) -> Tensor:
+        """:meth:`member_logits` in passes of at most ``chunk_size`` grasps → ``(n, Bp, L)``."""
+        Bp, L = h3.shape[:2]
+        step = max(1, chunk_size // Bp)
+        out = [self.member_logits(h3[:, i:i + step], S3[:, i:i + step],
+                                  None if psi3 is None else psi3[:, i:i + step])
+               for i in range(0, L, step)]
+        return torch.cat(out, -1)
+
+
+def _arrange(cfg: RatioConfig, planes: Planes, h: Tensor, S: Tensor | float | bool,
+             occupancy_features: Tensor | None, validate: bool):
+    """Check (when asked) and arrange a call's inputs per scene: ``(h3 (Bp, L, G),
+    S3 (Bp, L), psi3 (Bp, L, c) or None, lead)``."""
+    if validate:
+        S = check_outcomes(S)
+        check_ratio_planes(cfg, planes)
+        check_ratio_grasps(h, cfg.dof, cfg.workspace_size)
+    h3, lead = _to_scene_batch(h, planes.batch_size, "grasps")
+    Bp, L = h3.shape[:2]
+    S3 = torch.broadcast_to(torch.as_tensor(S).to(h.device), lead).reshape(Bp, L)
+    psi3 = None
+    if occupancy_features is not None:
+        _check_occupancy_features(cfg, occupancy_features, lead)
+        psi3 = occupancy_features.reshape(Bp, L, -1)
+    return h3, S3, psi3, lead
+
+
 class RatioEstimator(nn.Module):
     """Log-ratio ``log r(S | h, o, P)`` as the classifier's logit (eq. 9).
 
@@ -358,10 +556,14 @@ class RatioEstimator(nn.Module):
     applied to the planes once per scene and the windows are cut from the projected planes; the
     ReLU follows the resampling. Then two 3x3 convolutions with stride 2.
 
+    The layers live in ``project``, ``local`` and ``head_mlp`` (in forward order, ReLUs
+    included), which fixes the parameter names of checkpoints; the pass itself is the module's
+    one forward over stacked members, with this estimator as the only member.
+
     Args:
         config: sizes; defaults when ``None``.
-        seed: when given, the parameters are initialised from ``torch.manual_seed(seed)`` inside
-            ``torch.random.fork_rng`` (the caller's global RNG state is left untouched).
+        seed: initialises the parameters under :func:`~sbi_grasp.nets.convonet.seeded_init`
+            when given.
     """
 
     def __init__(self, config: RatioConfig | None = None, seed: int | None = None):
@@ -370,12 +572,9 @@ class RatioEstimator(nn.Module):
         if not isinstance(self.config, RatioConfig):
             raise TypeError(f"config must be a RatioConfig, got {type(config).__name__}")
         cfg = self.config
-        n, c, r = len(cfg.planes), cfg.feature_dim, cfg.crop_resolution
+        n, c = len(cfg.planes), cfg.feature_dim
         k1, k2, k3 = cfg.conv_channels
-        r_out = math.ceil(math.ceil(r / 2) / 2)
-        with torch.random.fork_rng(devices=[], enabled=seed is not None):
-            if seed is not None:
-                torch.manual_seed(seed)
+        with seeded_init(seed):
             self.project = nn.Conv2d(n * c, n * k1, 1, groups=n)
             self.local = nn.Sequential(
                 nn.ReLU(),
@@ -383,7 +582,7 @@ class RatioEstimator(nn.Module):
                 nn.Conv2d(n * k2, n * k3, 3, stride=2, padding=1, groups=n), nn.ReLU(),
                 nn.Flatten(),
             )
-            width = n * k3 * r_out * r_out + c + 3 + (9 if cfg.dof == 6 else 2) + 1
+            width = _local_dim(cfg) + c + 3 + (9 if cfg.dof == 6 else 2) + 1
             layers: list[nn.Module] = []
             for w in cfg.hidden:
                 layers += [nn.Linear(width, w), nn.ReLU()]
@@ -392,22 +591,22 @@ class RatioEstimator(nn.Module):
             self.head_mlp = nn.Sequential(*layers)
 
     @property
-    def _dtype(self) -> torch.dtype:
+    def dtype(self) -> torch.dtype:
+        """The parameters' dtype (inputs are cast to it)."""
         return self.head_mlp[-1].weight.dtype
 
-    def _check_planes(self, planes: Planes) -> None:
-        if not isinstance(planes, Planes):
-            raise TypeError(f"planes must be Planes (from ConvOccupancyNet.encode), "
-                            f"got {type(planes).__name__}")
-        c = self.config.feature_dim
-        for name in self.config.planes:
-            p = planes.get(name)
-            if p.ndim != 4 or p.shape[1] != c or p.shape[0] != planes.batch_size:
-                raise ValueError(f"plane {name} must have shape (B, {c}, R, R); "
-                                 f"got {tuple(p.shape)}")
+    @property
+    def conv_layers(self) -> list[nn.Conv2d]:
+        """The two 3x3 convolutions, in order."""
+        return [m for m in self.local if isinstance(m, nn.Conv2d)]
+
+    @property
+    def linear_layers(self) -> list[nn.Linear]:
+        """The fully connected layers, in order (the last one gives the logit)."""
+        return [m for m in self.head_mlp if isinstance(m, nn.Linear)]
 
     def prepare(self, planes: Planes, h: Tensor, occupancy_features: Tensor | None = None, *,
-                validate: bool = True, stacked: Tensor | None = None) -> GraspInputs:
+                validate: bool = True) -> GraspInputs:
         """Window grids, ψ and grasp encoding of ``h`` (no parameters involved).
 
         Args:
@@ -416,57 +615,43 @@ class RatioEstimator(nn.Module):
             occupancy_features: optional precomputed ψ(P, x) of shape ``(*h.shape[:-1], c)``,
                 the sum over ``config.planes`` of the planes' samples at ``x``.
             validate: check the planes and grasps (``ValueError`` naming the problem).
-            stacked: the used planes as :func:`_stack_planes` stacks them, when the caller
-                holds them already (computed from ``planes`` otherwise).
         """
         cfg = self.config
         if validate:
-            self._check_planes(planes)
-            check_grasps(h, cfg.dof, cfg.workspace_size)
-        h3, lead = _to_scene_batch(h.to(self._dtype), planes.batch_size, "grasps")
-        geo = _grasp_geometry(cfg, h3)
-        if occupancy_features is None:
-            if stacked is None:
-                stacked = _stack_planes(planes, cfg.planes, self._dtype)
-            psi = _psi(stacked, geo.centre)
-        else:
-            if tuple(occupancy_features.shape) != (*lead, cfg.feature_dim):
-                raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
-                                 f"; got {tuple(occupancy_features.shape)}")
-            psi = occupancy_features.to(self._dtype).reshape(-1, cfg.feature_dim)
-        pos = 2.0 * h3[..., :3] / cfg.workspace_size - 1.0
-        grasp = torch.cat([pos, geo.orient], -1).flatten(0, 1)
-        r = cfg.crop_resolution
-        grids = geo.grids.reshape(len(cfg.planes) * h3.shape[0], h3.shape[1] * r, r, 2)
-        return GraspInputs(grids, psi, grasp, lead)
-
-    def project_planes(self, planes: Planes) -> Tensor:
-        """The first (1x1) convolution on each used plane, stacked plane-major like
-        :func:`_stack_planes`: ``(n_planes * Bp, k1, R, R)``."""
-        n = len(self.config.planes)
-        stacked = torch.cat([planes.get(p).to(self._dtype) for p in self.config.planes], 1)
-        return torch.cat(self.project(stacked).chunk(n, 1), 0)
+            check_ratio_planes(cfg, planes)
+            check_ratio_grasps(h, cfg.dof, cfg.workspace_size)
+        h3, lead = _to_scene_batch(h, planes.batch_size, "grasps")
+        if occupancy_features is not None:
+            _check_occupancy_features(cfg, occupancy_features, lead)
+        stacked = (_stack_planes(planes, cfg.planes, self.dtype) if occupancy_features is None
+                   else None)
+        return _grasp_inputs(cfg, h3, stacked, occupancy_features, self.dtype)._replace(
+            shape=lead)
 
     def windows(self, planes: Planes, inputs: GraspInputs) -> Tensor:
-        """Projected windows of all used planes → ``(Bp * L, n_planes * k1, r, r)``."""
+        """Projected windows of all used planes (before their ReLU) →
+        ``(Bp * L, n_planes * k1, r, r)``."""
         cfg = self.config
-        return _sample_windows(self.project_planes(planes), inputs.grids, len(cfg.planes),
-                               cfg.crop_resolution)
-
-    def embed(self, windows: Tensor, inputs: GraspInputs) -> Tensor:
-        """Features before the outcome enters: ``(Bp * L, F)``."""
-        return torch.cat([self.local(windows), inputs.psi, inputs.grasp], -1)
-
-    def head(self, features: Tensor, S: Tensor) -> Tensor:
-        """Logit from ``features: (L, F)`` and outcomes ``S: (L,)`` in {0, 1} → ``(L,)``."""
-        s = (2.0 * S.to(features.dtype) - 1.0).reshape(-1, 1).expand(features.shape[0], 1)
-        return self.head_mlp(torch.cat([features, s], -1)).squeeze(-1)
+        return _sample_windows(_project_planes([self], planes, self.dtype), inputs.grids,
+                               len(cfg.planes), cfg.crop_resolution)
 
     def features(self, planes: Planes, h: Tensor, occupancy_features: Tensor | None = None, *,
                  validate: bool = True) -> tuple[Tensor, tuple[int, ...]]:
-        """Outcome-free features of ``h`` and the output's leading shape (see :meth:`head`)."""
+        """Outcome-free features of ``h`` and the output's leading shape (see :meth:`head`):
+        ``(Bp * L, F)``, the local features Ψ, then ψ and the encoded grasp."""
         inputs = self.prepare(planes, h, occupancy_features, validate=validate)
-        return self.embed(self.windows(planes, inputs), inputs), inputs.shape
+        cfg = self.config
+        local = _local_features(_stack_convs([self]), _project_planes([self], planes, self.dtype),
+                                inputs.grids, len(cfg.planes), cfg.crop_resolution)
+        return torch.cat([local[0], inputs.psi, inputs.grasp], -1), inputs.shape
+
+    def head(self, features: Tensor, S: Tensor) -> Tensor:
+        """Logit from ``features: (L, F)`` (:meth:`features`) and outcomes ``S`` in {0, 1}
+        broadcastable to ``(L,)`` → ``(L,)``."""
+        s = _outcome_column(S, features.dtype).expand(features.shape[0], 1)
+        d = _local_dim(self.config)
+        shared = torch.cat([features[:, d:], s], -1)
+        return _head(_stack_head([self]), features[:, :d].unsqueeze(0), shared)[0]
 
     def forward(self, planes: Planes, h: Tensor, S: Tensor | float | bool = 1,
                 occupancy_features: Tensor | None = None, *, validate: bool = True) -> Tensor:
@@ -482,37 +667,17 @@ class RatioEstimator(nn.Module):
         Returns:
             ``(*h.shape[:-1])`` log-ratios.
         """
-        S = check_outcomes(S) if validate else torch.as_tensor(S)
-        feats, shape = self.features(planes, h, occupancy_features, validate=validate)
-        return self.head(feats, _flat_outcomes(S, shape, feats.device)).reshape(shape)
-
-
-def _flat_outcomes(S: Tensor, shape: tuple[int, ...], device: torch.device) -> Tensor:
-    return torch.broadcast_to(S.to(device), shape).reshape(-1)
-
-
-def _grouped_convs(members: Sequence[RatioEstimator], n_planes: int) -> list[tuple[Tensor, Tensor]]:
-    """The members' two 3x3 convolutions as grouped ones, a group per (plane, member).
-
-    Returns ``[(weight, bias)]`` per layer, channels in (plane, member, channel) order.
-    """
-    out = []
-    for layer in (1, 3):
-        convs = [m.local[layer] for m in members]
-        weight = torch.cat([c.weight.chunk(n_planes, 0)[j]
-                            for j in range(n_planes) for c in convs], 0)
-        bias = torch.cat([c.bias.chunk(n_planes, 0)[j] for j in range(n_planes) for c in convs], 0)
-        out.append((weight, bias))
-    return out
+        h3, S3, psi3, lead = _arrange(self.config, planes, h, S, occupancy_features, validate)
+        return _Fused([self], planes).member_logits(h3, S3, psi3).reshape(lead)
 
 
 class RatioEnsemble(nn.Module):
     """Ensemble ``log r̂ = logsumexp_i(log r_i) - log n`` (eq. 11) of estimators with one config.
 
     Evaluation shares the parameter-free work across members (window grids, ψ, the resampling
-    of the members' projected planes) and runs the members' convolutions as one grouped
-    convolution. Grasps are processed in chunks of at most ``chunk_size`` per pass, which keeps
-    the windows in cache (about twice as fast as one pass over 1800 grasps on a CPU).
+    of the members' projected planes) and runs the members as one network (grouped
+    convolutions, batched heads). Grasps are processed in chunks of at most ``chunk_size`` per
+    pass, which keeps the windows in cache.
 
     Args:
         members: the trained estimators (same :class:`RatioConfig`).
@@ -552,50 +717,10 @@ class RatioEnsemble(nn.Module):
                           occupancy_features: Tensor | None = None, *,
                           validate: bool = True) -> Tensor:
         """Every member's ``log r_i``: ``(n, *h.shape[:-1])``; same arguments as ``forward``."""
-        first = self.members[0]
-        cfg = first.config
-        if validate:
-            S = check_outcomes(S)
-            first._check_planes(planes)
-            check_grasps(h, cfg.dof, cfg.workspace_size)
-        h3, lead = _to_scene_batch(h, planes.batch_size, "grasps")
-        Bp, L = h3.shape[:2]
-        S3 = torch.broadcast_to(torch.as_tensor(S).to(h.device), lead).reshape(Bp, L)
-        psi3 = None
-        if occupancy_features is not None:
-            if tuple(occupancy_features.shape) != (*lead, cfg.feature_dim):
-                raise ValueError(f"occupancy_features must have shape {(*lead, cfg.feature_dim)}"
-                                 f"; got {tuple(occupancy_features.shape)}")
-            psi3 = occupancy_features.reshape(Bp, L, -1)
-        # Members' projected planes on channels, planes stacked: (P * Bp, n * k1, R, R).
-        projected = torch.cat([m.project_planes(planes) for m in self.members], 1)
-        raw = _stack_planes(planes, cfg.planes, first._dtype) if psi3 is None else None
-        step = max(1, self.chunk_size // Bp)
-        out = [self._chunk(planes, projected, raw, h3[:, i:i + step], S3[:, i:i + step],
-                           None if psi3 is None else psi3[:, i:i + step])
-               for i in range(0, L, step)]
-        return torch.cat(out, -1).reshape(len(self.members), *lead)
-
-    def _chunk(self, planes: Planes, projected: Tensor, raw: Tensor | None, h3: Tensor,
-               S3: Tensor, psi3: Tensor | None) -> Tensor:
-        """``log r_i`` of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
-        first = self.members[0]
-        cfg = first.config
-        inputs = first.prepare(planes, h3, psi3, validate=False, stacked=raw)
-        n_planes, n_members = len(cfg.planes), len(self.members)
-        # One resampling for all planes and members, then one grouped convolution per layer
-        # with a group per (plane, member): channel order (plane, member, channel) throughout.
-        x = F.relu(_sample_windows(projected, inputs.grids, n_planes, cfg.crop_resolution))
-        for weight, bias in _grouped_convs(list(self.members), n_planes):
-            x = F.relu(F.conv2d(x, weight, bias, stride=2, padding=1,
-                                groups=n_planes * n_members))
-        N = x.shape[0]
-        local = x.reshape(N, n_planes, n_members, -1).permute(2, 0, 1, 3).reshape(
-            n_members, N, -1)
-        S_flat = S3.reshape(-1)
-        out = [m.head(torch.cat([local[i], inputs.psi, inputs.grasp], -1), S_flat)
-               for i, m in enumerate(self.members)]
-        return torch.stack(out).reshape(n_members, *inputs.shape)
+        cfg = self.members[0].config
+        h3, S3, psi3, lead = _arrange(cfg, planes, h, S, occupancy_features, validate)
+        out = _Fused(list(self.members), planes).chunked(h3, S3, psi3, self.chunk_size)
+        return out.reshape(len(self.members), *lead)
 
     def forward(self, planes: Planes, h: Tensor, S: Tensor | float | bool = 1,
                 occupancy_features: Tensor | None = None, *, validate: bool = True) -> Tensor:
@@ -609,15 +734,15 @@ class BoundRatios:
 
     Numerically the sum of ``ensemble(planes, h, S)`` over ``ensembles`` (up to float rounding),
     differentiable in ``h``; the ensembles' weights and the planes are treated as constants
-    (inference only: train with :class:`RatioEnsemble`). Everything that depends on the scene
-    and the weights alone is computed here, once.
+    (inference only: train with :class:`RatioEnsemble`). The members of all rounds run as one
+    network, and everything that depends on the scene and the weights alone (projected planes,
+    stacked weights) is computed here, once.
 
     Args:
         ensembles: :class:`RatioEnsemble` s whose members share one :class:`RatioConfig`.
         planes: the encoded scene(s) (``Planes`` of batch ``B``).
-        chunk_size: grasps per internal pass; the fused members' windows of 64 grasps stay in
-            cache (ranking 1800 candidates with the shipped two-round 6-DoF model: 0.115 s
-            against 0.18 s with 512).
+        chunk_size: grasps per internal pass; smaller than :class:`RatioEnsemble`'s default
+            because the windows of all rounds' members go through each pass (``BENCHMARKS.md``).
     """
 
     def __init__(self, ensembles: Sequence[RatioEnsemble], planes: Planes,
@@ -628,71 +753,24 @@ class BoundRatios:
         if not _pos_int(chunk_size):
             raise ValueError(f"chunk_size must be a positive int, got {chunk_size!r}")
         members = [m for e in ensembles for m in e.members]
-        first = members[0]
         for k, e in enumerate(ensembles[1:], 1):
-            if e.members[0].config != first.config:
+            if e.members[0].config != members[0].config:
                 raise ValueError(f"ensemble {k} has a different member configuration from "
                                  "ensemble 0; bind them separately")
-        first._check_planes(planes)
-        self.config = cfg = first.config
+        self.config = cfg = members[0].config
+        check_ratio_planes(cfg, planes)
         self.planes = planes
         self.chunk_size = chunk_size
         self.sizes = [len(e.members) for e in ensembles]
-        self._first = first
-        n_planes, n = len(cfg.planes), len(members)
         with torch.no_grad():
-            self._projected = torch.cat([m.project_planes(planes) for m in members], 1)
-            self._raw = _stack_planes(planes, cfg.planes, first._dtype)
-            self._convs = _grouped_convs(members, n_planes)
-            linears = [[layer for layer in m.head_mlp if isinstance(layer, nn.Linear)]
-                       for m in members]
-            k3 = cfg.conv_channels[2]
-            r_out = math.ceil(math.ceil(cfg.crop_resolution / 2) / 2)
-            self._local_dim = n_planes * k3 * r_out * r_out
-            w1 = torch.stack([lin[0].weight for lin in linears])  # (n, out, in)
-            # First layer: the local features differ per member, [ψ, grasp, s] are shared.
-            self._w1_local = w1[..., :self._local_dim].transpose(1, 2).contiguous()
-            self._w1_shared = w1[..., self._local_dim:].reshape(
-                n * w1.shape[1], -1).t().contiguous()  # (shared_in, n * out)
-            self._b1 = torch.stack([lin[0].bias for lin in linears]).unsqueeze(1)
-            self._layers = [(torch.stack([lin[i].weight for lin in linears]).transpose(1, 2)
-                             .contiguous(),
-                             torch.stack([lin[i].bias for lin in linears]).unsqueeze(1))
-                            for i in range(1, len(linears[0]))]
-        self._n = n
+            self._fused = _Fused(members, planes)
 
     def member_log_ratios(self, h: Tensor, S: Tensor | float | bool = 1, *,
                           validate: bool = True) -> Tensor:
         """Every member's ``log r_i`` of every ensemble, concatenated: ``(n_total, *lead)``."""
-        cfg = self.config
-        if validate:
-            S = check_outcomes(S)
-            check_grasps(h, cfg.dof, cfg.workspace_size)
-        h3, lead = _to_scene_batch(h.to(self._first._dtype), self.planes.batch_size, "grasps")
-        Bp, L = h3.shape[:2]
-        S3 = torch.broadcast_to(torch.as_tensor(S).to(h.device), lead).reshape(Bp, L)
-        step = max(1, self.chunk_size // Bp)
-        out = [self._chunk(h3[:, i:i + step], S3[:, i:i + step]) for i in range(0, L, step)]
-        return torch.cat(out, -1).reshape(self._n, *lead)
-
-    def _chunk(self, h3: Tensor, S3: Tensor) -> Tensor:
-        """Member log-ratios of grasps ``h3: (Bp, l, G)`` → ``(n, Bp, l)``."""
-        cfg = self.config
-        P, n = len(cfg.planes), self._n
-        inputs = self._first.prepare(self.planes, h3, None, validate=False, stacked=self._raw)
-        # In-place ReLUs: no backward of the resampling, conv2d or baddbmm needs its output.
-        x = _sample_windows(self._projected, inputs.grids, P, cfg.crop_resolution).relu_()
-        for weight, bias in self._convs:
-            x = F.conv2d(x, weight, bias, stride=2, padding=1, groups=P * n).relu_()
-        N = x.shape[0]
-        local = x.reshape(N, P, n, -1).permute(2, 0, 1, 3).reshape(n, N, -1)
-        s = 2.0 * S3.reshape(-1, 1).to(local.dtype) - 1.0
-        shared = torch.cat([inputs.psi, inputs.grasp, s], -1) @ self._w1_shared  # (N, n * out)
-        z = torch.baddbmm(self._b1, local, self._w1_local)
-        z = z + shared.reshape(N, n, -1).transpose(0, 1)
-        for weight, bias in self._layers:
-            z = torch.baddbmm(bias, z.relu_(), weight)
-        return z.squeeze(-1).reshape(n, *inputs.shape)
+        h3, S3, _, lead = _arrange(self.config, self.planes, h, S, None, validate)
+        out = self._fused.chunked(h3, S3, None, self.chunk_size)
+        return out.reshape(self._fused.n, *lead)
 
     def __call__(self, h: Tensor, S: Tensor | float | bool = 1, *,
                  validate: bool = True) -> Tensor:

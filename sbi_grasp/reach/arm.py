@@ -10,17 +10,16 @@ Frames and numbers of the two shipped arms:
 
 * Panda (``pybullet_data/franka_panda/panda.urdf``): E = ``panda_hand``, the hand flange frame,
   the same frame as the link frame of the simulated free hand (VGN's Panda hand; its finger
-  joints are at z = 0.0584 of this frame in both URDFs). The finger collision mesh
-  (``meshes/collision/finger.obj``) spans z ∈ [0, 0.0538] of the finger frame, so the finger tips
-  are at z = 0.0584 + 0.0538 = 0.1122; VGN's finger depth is 0.05 m, so the TCP, the centre of
-  the pads, is half of it behind the tips: T_E_TCP = Trans(0, 0, 0.1122 − 0.025) = Trans(0, 0,
-  0.0872), identical to :attr:`sbi_grasp.sim.gripper.HandSpec.T_link_tcp` of the simulated hand
-  (so the arm puts its hand exactly where the simulated hand was). The URDF's own
-  ``panda_grasptarget`` (z = 0.105) is the finger-tip region, not the pad centre, and is not used.
-  The fingers are held open (0.04 m each).
+  joints are at z = 0.0584 of this frame in both URDFs, the same finger meshes end at
+  z = 0.1122). The TCP and the hand's shape are read from the simulated hand's spec
+  (:func:`sbi_grasp.sim.hand.panda_hand`): T_E_TCP = :attr:`~sbi_grasp.sim.hand.HandSpec.
+  T_link_tcp` = Trans(0, 0, 0.0872), so the arm puts its hand exactly where the simulated hand
+  was. The URDF's own ``panda_grasptarget`` (z = 0.105) is the finger-tip region, not the pad
+  centre, and is not used. The fingers are held open (0.04 m each).
 * KUKA iiwa (``pybullet_data/kuka_iiwa/model.urdf``, no gripper): E = ``lbr_iiwa_link_7``; the
-  shipped box-primitive hand (``sbi_grasp/assets/hand/hand.urdf``) is carried as a separate body
-  at Trans(0, 0, 0.045) of E (the media flange), so T_E_TCP = Trans(0, 0, 0.045 + 0.0872).
+  simulated hand's URDF (the spec's :attr:`~sbi_grasp.sim.hand.HandSpec.urdf`) is carried as a
+  separate body at Trans(0, 0, 0.045) of E (the media flange), so T_E_TCP = Trans(0, 0, 0.045) ·
+  T_link_tcp.
 
 Default base pose (Panda): T_S_base = Trans(−0.40, 0.15, 0.05), i.e. on the table plane, 0.40 m
 behind the workspace's x = 0 face and centred in y, facing +x. Then every top-down grasp with
@@ -38,7 +37,8 @@ A configuration is in collision when
   or an added box;
 * a hand link (the hand and its fingers) penetrates the table by more than 2 mm, or comes
   closer than ``margin`` to the cloud or a box *outside the hand corridor* of the grasp being
-  planned — the box swept by the hand's bounding box from the pregrasp to the grasp pose;
+  planned — the box swept by the hand's bounding box (the spec's
+  :meth:`~sbi_grasp.sim.hand.HandSpec.bounding_box`) from the pregrasp to the grasp pose;
 * two arm links that are neither adjacent nor touching at the home configuration (the rule of
   MoveIt's setup assistant for its allowed-collision matrix) interpenetrate.
 
@@ -52,7 +52,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +66,8 @@ from sbi_grasp.geometry import (
     pose_inverse,
     pose_matrix,
 )
+from sbi_grasp.perception import voxel_downsample
+from sbi_grasp.sim.hand import PANDA_TCP_Z, panda_hand
 from sbi_grasp.sim.world import World
 
 __all__ = [
@@ -74,21 +75,12 @@ __all__ = [
     "ArmWorld",
     "panda_arm",
     "kuka_iiwa",
-    "voxel_downsample",
     "PANDA_TCP_Z",
     "DEFAULT_PANDA_BASE",
 ]
 
-#: TCP along the z axis of the Panda hand flange frame (finger tips at 0.1122, minus half the
-#: 0.05 m finger depth).
-PANDA_TCP_Z = 0.0584 + 0.0538 - 0.05 / 2
 #: Default Panda base position in F_S (facing +x).
 DEFAULT_PANDA_BASE = (-0.40, 0.15, TABLE_HEIGHT)
-# The Panda hand's collision hull in the TCP frame (hand.obj spans x ±0.0316, y −0.104 … 0.1004,
-# z −0.0259 … 0.066 of the flange frame; the finger tips reach z = 0.1122).
-_PANDA_HAND_BOX = ((-0.0316, -0.104, -0.0259 - PANDA_TCP_Z), (0.0316, 0.104, 0.1122 - PANDA_TCP_Z))
-# The shipped box hand (sbi_grasp/assets/hand/hand.urdf) in its TCP frame.
-_BOX_HAND_BOX = ((-0.031, -0.1, -0.026 - PANDA_TCP_Z), (0.031, 0.1, 0.1122 - PANDA_TCP_Z))
 _KUKA_FLANGE = 0.045
 
 
@@ -137,7 +129,9 @@ class ArmSpec:
             arms whose URDF has no hand; ``None`` when it does.
         hand_pose: ``(position (3,), quat (4,))`` of the carried hand's base link in E.
         hand_box: ``((3,), (3,))`` lower and upper corners of the hand's bounding box in the TCP
-            frame (defines the hand corridor).
+            frame (defines the hand corridor); ``None`` → the simulated hand's
+            (:meth:`sbi_grasp.sim.hand.HandSpec.bounding_box` of :func:`~sbi_grasp.sim.hand.
+            panda_hand`).
     """
 
     name: str
@@ -154,10 +148,13 @@ class ArmSpec:
     hand_urdf: Path | None = None
     hand_pose: tuple[tuple[float, float, float], tuple[float, float, float, float]] = (
         (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-    hand_box: tuple[tuple[float, float, float], tuple[float, float, float]] = _PANDA_HAND_BOX
+    hand_box: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "urdf", Path(self.urdf))
+        if self.hand_box is None:
+            box = panda_hand().bounding_box()
+            object.__setattr__(self, "hand_box", (tuple(box[0]), tuple(box[1])))
         if self.hand_urdf is not None:
             object.__setattr__(self, "hand_urdf", Path(self.hand_urdf))
         pos, quat = _as_pose((self.base_position, self.base_orientation))
@@ -212,16 +209,17 @@ def panda_arm(base=DEFAULT_PANDA_BASE, urdf: str | Path | None = None) -> ArmSpe
     """
     pos, quat = _as_pose(base)
     path = Path(urdf) if urdf is not None else _pybullet_data("franka_panda", "panda.urdf")
+    hand = panda_hand()
     return ArmSpec(
         name="panda", urdf=path, base_position=pos, base_orientation=quat, ee_link="panda_hand",
-        tcp_position=(0.0, 0.0, PANDA_TCP_Z), tcp_orientation=(0.0, 0.0, 0.0, 1.0),
+        tcp_position=hand.tcp_position, tcp_orientation=hand.tcp_orientation,
         home=(0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4),
         held_joints={"panda_finger_joint1": 0.04, "panda_finger_joint2": 0.04},
         hand_links=("panda_hand", "panda_leftfinger", "panda_rightfinger", "panda_grasptarget"))
 
 
 def kuka_iiwa(base=(-0.45, 0.15, 0.0), urdf: str | Path | None = None) -> ArmSpec:
-    """The KUKA LBR iiwa of ``pybullet_data`` carrying the shipped box hand at its flange.
+    """The KUKA LBR iiwa of ``pybullet_data`` carrying the simulated hand at its flange.
 
     Args:
         base: base pose in F_S (as for :func:`panda_arm`); default 0.45 m behind the workspace on
@@ -230,32 +228,16 @@ def kuka_iiwa(base=(-0.45, 0.15, 0.0), urdf: str | Path | None = None) -> ArmSpe
     """
     pos, quat = _as_pose(base)
     path = Path(urdf) if urdf is not None else _pybullet_data("kuka_iiwa", "model.urdf")
-    hand = Path(str(resources.files("sbi_grasp").joinpath("assets", "hand", "hand.urdf")))
+    hand = panda_hand()
+    T_ee_tcp = pose_matrix((0.0, 0.0, _KUKA_FLANGE), (0.0, 0.0, 0.0, 1.0)) @ hand.T_link_tcp
+    box = hand.bounding_box()
     return ArmSpec(
         name="kuka_iiwa", urdf=path, base_position=pos, base_orientation=quat,
-        ee_link="lbr_iiwa_link_7", tcp_position=(0.0, 0.0, _KUKA_FLANGE + PANDA_TCP_Z),
-        tcp_orientation=(0.0, 0.0, 0.0, 1.0),
+        ee_link="lbr_iiwa_link_7", tcp_position=tuple(float(v) for v in T_ee_tcp[:3, 3]),
+        tcp_orientation=tuple(float(v) for v in matrix_to_quat(T_ee_tcp[:3, :3])),
         home=(0.0, 0.5, 0.0, -1.6, 0.0, 1.05, 0.0),
-        hand_urdf=hand, hand_pose=((0.0, 0.0, _KUKA_FLANGE), (0.0, 0.0, 0.0, 1.0)),
-        hand_box=_BOX_HAND_BOX)
-
-
-def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
-    """Centroids of the occupied cells of a grid of side ``voxel``. ``(N, 3) → (M, 3)``."""
-    points = np.asarray(points, float)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (N, 3), got {points.shape}")
-    if not np.isfinite(points).all():
-        raise ValueError("points contain NaN or infinite values")
-    if not voxel > 0:
-        raise ValueError(f"voxel size must be positive, got {voxel}")
-    if len(points) == 0:
-        return points.reshape(0, 3)
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    sums = np.zeros((len(counts), 3))
-    np.add.at(sums, inverse.reshape(-1), points)
-    return sums / counts[:, None]
+        hand_urdf=hand.urdf, hand_pose=((0.0, 0.0, _KUKA_FLANGE), (0.0, 0.0, 0.0, 1.0)),
+        hand_box=(tuple(box[0]), tuple(box[1])))
 
 
 class ArmWorld:

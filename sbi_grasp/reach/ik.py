@@ -37,7 +37,7 @@ from sbi_grasp.geometry import (
 if TYPE_CHECKING:
     from sbi_grasp.reach.arm import ArmWorld
 
-__all__ = ["IKResult", "solve_ik", "as_tcp_pose", "flip_grasp"]
+__all__ = ["IKResult", "solve_ik", "as_tcp_pose", "flip_grasp", "as_generator"]
 
 _HALF_TURN_Z = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -91,7 +91,9 @@ def flip_grasp(h: np.ndarray) -> np.ndarray:
     return np.concatenate([T[:3, 3], matrix_to_quat(T[:3, :3])])
 
 
-def _rng(seed) -> np.random.Generator:
+def as_generator(seed) -> np.random.Generator:
+    """``seed`` as a NumPy generator: a ``Generator`` is returned as it is, an int seeds a new one;
+    ``TypeError`` otherwise."""
     if isinstance(seed, np.random.Generator):
         return seed
     if isinstance(seed, int | np.integer):
@@ -179,7 +181,7 @@ def solve_ik(arm_world: ArmWorld, target, *, restarts: int = 8, seed=0,
     T_target, h = as_tcp_pose(target)
     if not (isinstance(restarts, int | np.integer) and restarts >= 0):
         raise ValueError(f"restarts must be a non-negative int, got {restarts!r}")
-    rng = _rng(seed)
+    rng = as_generator(seed)
     first = arm_world.home if start is None else np.asarray(start, float)
     if first.shape != (arm_world.n,):
         raise ValueError(f"start must have shape ({arm_world.n},), got {first.shape}")

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sbi_grasp.reach.ik import _rng, as_tcp_pose, solve_ik
+from sbi_grasp.reach.ik import as_generator, as_tcp_pose, solve_ik
 
 if TYPE_CHECKING:
     from sbi_grasp.reach.arm import ArmWorld
@@ -174,7 +174,7 @@ def plan_path(arm_world: ArmWorld, q_start: np.ndarray, q_goal: np.ndarray, *, s
         raise ValueError(f"timeout must be a positive number of seconds, got {timeout}")
     if not (resolution > 0 and extend > 0):
         raise ValueError(f"resolution and extend must be positive, got {resolution}, {extend}")
-    rng = _rng(seed)
+    rng = as_generator(seed)
     q_start = np.asarray(q_start, float)
     q_goal = np.asarray(q_goal, float)
     for name, q in (("q_start", q_start), ("q_goal", q_goal)):
@@ -244,7 +244,7 @@ def approach_path(arm_world: ArmWorld, q_grasp: np.ndarray, grasp, *, distance: 
     T_grasp, _ = as_tcp_pose(grasp)
     if not (distance >= 0 and step > 0):
         raise ValueError(f"need distance >= 0 and step > 0, got {distance}, {step}")
-    rng = _rng(seed)
+    rng = as_generator(seed)
     k = max(1, math.ceil(distance / step))
     path = [np.asarray(q_grasp, float)]
     for i in range(1, k + 1):

@@ -82,9 +82,9 @@ def grasp_motion(arm_world: ArmWorld, grasp, *, seed=0, require_path: bool = Tru
     Returns:
         :class:`GraspMotion`.
     """
-    from sbi_grasp.reach.ik import _rng
+    from sbi_grasp.reach.ik import as_generator
 
-    rng = _rng(seed)
+    rng = as_generator(seed)
     T, h = as_tcp_pose(grasp)
     saved = arm_world.corridor_state()
     try:

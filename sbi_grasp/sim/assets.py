@@ -21,6 +21,12 @@ Pybullet's base frame is the *inertial* frame of the URDF link (``getBasePositio
 reports it), not the link frame; :attr:`ObjectSpec.T_link_base` converts between the two. It is
 the identity for all of VGN's objects and for ``random_urdfs``.
 
+Masses. A folder's objects keep the masses of their URDFs. :class:`UrdfFolder` warns, naming the
+URDF, about an object whose mass is not positive (pybullet would make it static) or more than
+``MASS_OUTLIER_FACTOR`` (≈ 316, 2.5 decades) times above or below the median mass of the set —
+VGN's pile/train spans about 1/120 to 55 times its median, so such a mass is most likely a unit
+mistake.
+
 Scale conventions. ``ObjectSpec.scale`` is the fixed base ``globalScaling`` of an object (1 for
 VGN's URDFs, a fit-to-the-gripper factor for ``random_urdfs``); a scene multiplies it by a factor
 drawn from the set's ``scale_range`` each time it places the object. VGN's packed scenes draw
@@ -34,6 +40,7 @@ from __future__ import annotations
 import functools
 import math
 import os
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -52,12 +59,15 @@ __all__ = [
     "object_set",
     "OBJECTS_ENV_VAR",
     "VGN_PACKED_SCALE",
+    "MASS_OUTLIER_FACTOR",
 ]
 
 #: Environment variable naming a default object folder for :func:`object_set`.
 OBJECTS_ENV_VAR = "SBI_GRASP_OBJECTS"
 #: VGN's per-placement scale factor range for packed scenes.
 VGN_PACKED_SCALE = (0.7, 0.9)
+#: A URDF mass this many times above or below a set's median mass gets a warning.
+MASS_OUTLIER_FACTOR = 10.0**2.5
 
 _Origin = tuple[float, float, float, float, float, float, float]
 _IDENTITY: _Origin = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)
@@ -77,6 +87,7 @@ class ObjectSpec:
             qz, qw)`` at unit global scaling.
         inertial_origin: the inertial frame (pybullet's base frame) in the link frame, same
             layout.
+        mass: the link's ``<inertial><mass>`` in kg (``None`` when the URDF gives none).
     """
 
     name: str
@@ -86,6 +97,7 @@ class ObjectSpec:
     mesh_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
     collision_origin: _Origin = _IDENTITY
     inertial_origin: _Origin = _IDENTITY
+    mass: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.scale, int | float) and math.isfinite(self.scale)
@@ -133,8 +145,13 @@ class ObjectSpec:
             mesh_scale = mesh_scale * 3
         if len(mesh_scale) != 3:
             raise ValueError(f"URDF {urdf}: mesh scale {mesh.get('scale')!r} is not 1 or 3 numbers")
+        mass_element = link.find("inertial/mass")
+        try:
+            mass = None if mass_element is None else float(mass_element.get("value", ""))
+        except ValueError as err:
+            raise ValueError(f"URDF {urdf}: bad <mass value>: {err}") from err
         return cls(name=urdf.stem, urdf=urdf, collision_mesh=mesh_path, scale=float(scale),
-                   mesh_scale=mesh_scale,
+                   mesh_scale=mesh_scale, mass=mass,
                    collision_origin=_parse_origin(collisions[0].find("origin"), urdf),
                    inertial_origin=_parse_origin(link.find("inertial/origin"), urdf))
 
@@ -227,6 +244,7 @@ class UrdfFolder:
         self.scale_range = _check_scale_range(scale)
         self.name = name if name is not None else f"{path.parent.name}/{path.name}"
         self.objects = tuple(ObjectSpec.from_urdf(u) for u in urdfs)
+        _warn_mass_outliers(self.objects, self.name)
 
     def __repr__(self) -> str:
         return f"UrdfFolder({str(self.path)!r}, {len(self.objects)} objects)"
@@ -304,6 +322,23 @@ def object_set(name_or_path: str | Path | None = None, split: str = "train") -> 
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def _warn_mass_outliers(objects: tuple[ObjectSpec, ...], set_name: str) -> None:
+    """Warn about masses that are not positive or far from the set's median (see the module)."""
+    masses = np.array([o.mass for o in objects if o.mass is not None and o.mass > 0])
+    median = float(np.median(masses)) if len(masses) else math.nan
+    for o in objects:
+        if o.mass is None:
+            continue
+        if not (math.isfinite(o.mass) and o.mass > 0):
+            warnings.warn(f"object set {set_name!r}: {o.urdf} has mass {o.mass}; pybullet makes "
+                          "a body without positive mass static", UserWarning, stacklevel=3)
+        elif len(masses) > 1 and not (median / MASS_OUTLIER_FACTOR <= o.mass
+                                      <= median * MASS_OUTLIER_FACTOR):
+            warnings.warn(f"object set {set_name!r}: {o.urdf} has mass {o.mass:.4g} kg, far "
+                          f"outside the set's range (median {median:.4g} kg, expected within a "
+                          f"factor {MASS_OUTLIER_FACTOR:.0f} of it)", UserWarning, stacklevel=3)
 
 
 def _parse_origin(element: ET.Element | None, urdf: Path) -> _Origin:

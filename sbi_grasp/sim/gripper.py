@@ -1,8 +1,10 @@
-r"""The free-floating parallel-jaw hand and grasp execution, S ~ p(S | h, z).
+r"""Grasp execution with the free-floating parallel-jaw hand, S ~ p(S | h, z).
 
 This module is the simulator of the grasp outcome (paper, Sec. IV-A, Eq. 22): given a settled
 scene z in a :class:`~sbi_grasp.sim.world.World` and hand configurations h = (x, q), it returns
-the binary outcome S of each grasp (and why it failed).
+the binary outcome S of each grasp (and why it failed). The hand itself (its URDF, dimensions
+and TCP; :class:`HandSpec`, :func:`panda_hand`) is described in :mod:`sbi_grasp.sim.hand`; the
+names are importable from here too.
 
 Frames. A grasp h = (x, q) places the tool centre point (TCP, the centre between the two finger
 pads) at x ∈ F_S, with q rotating F_S onto the hand frame (z = approach direction, y = finger
@@ -19,8 +21,10 @@ Protocol of one grasp, always started from the same saved state of the scene:
    open. Any contact of the hand with another body → ``collision_pregrasp``. Decided kinematically
    (the hand is teleported and ``getClosestPoints`` queried; physics is not stepped).
 2. approach: the hand is teleported along the segment T_S_pre → T_S_TCP in steps of a few mm; any
-   contact → ``collision_approach`` (kinematic too). The pregrasp and approach checks only query
-   the bodies whose axis-aligned boxes overlap the box swept by the hand.
+   contact → ``collision_approach`` (kinematic too; with ``allow_contact``, VGN's clutter-removal
+   rule, the hand instead stops at the last contact-free step and closes there). The pregrasp
+   and approach checks only query the bodies whose axis-aligned boxes overlap the box swept by
+   the hand.
 3. close: if, sweeping the fingers shut kinematically in steps of s with a distance tolerance
    s / 2 (any point of the swept volume is within s / 2 of a sampled finger), nothing comes near
    a finger, the fingers would close on nothing → ``empty`` without physics. Otherwise the hand is
@@ -43,13 +47,9 @@ Reason codes are indices into :data:`REASONS`.
 from __future__ import annotations
 
 import math
-import os
 import time
-import xml.etree.ElementTree as ET
 from collections.abc import Sequence
 from dataclasses import dataclass
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -62,6 +62,7 @@ from sbi_grasp.geometry import (
     pose_matrix,
     quat_to_matrix,
 )
+from sbi_grasp.sim.hand import HAND_ENV_VAR, HandSpec, panda_hand
 from sbi_grasp.sim.world import World
 
 __all__ = [
@@ -83,111 +84,8 @@ __all__ = [
 REASONS = ("success", "collision_pregrasp", "collision_approach", "empty", "slipped")
 SUCCESS, COLLISION_PREGRASP, COLLISION_APPROACH, EMPTY, SLIPPED = range(len(REASONS))
 
-#: Environment variable naming a hand URDF in VGN's layout, used by :func:`panda_hand`.
-HAND_ENV_VAR = "SBI_GRASP_HAND"
-
-# VGN's Panda-hand layout (shared by the shipped hand): finger joints at z = 0.0584 of the link
-# frame, fingers 0.0538 m long, so the finger tips are at z = 0.1122.
-_FINGER_TIP_Z = 0.0584 + 0.0538
-_MAX_OPENING = 0.08
-_FINGER_DEPTH = 0.05
 # Physics steps between two reads of the finger opening (early exits of the close and lift).
 _CHECK_EVERY = 4
-
-
-@dataclass(frozen=True)
-class HandSpec:
-    """A parallel-jaw hand: its URDF and the numbers the grasp protocol needs.
-
-    Args:
-        urdf: path to the hand's URDF (base link = the palm, two prismatic finger joints whose
-            positions are each half the opening).
-        finger_joints: names of the two finger joints.
-        finger_joint_indices: their pybullet joint indices (checked against the names on load).
-        max_opening: largest distance between the finger pads in metres.
-        finger_depth: length of the finger pads along the approach axis in metres.
-        tcp_position: ``(3,)`` TCP position in the URDF base link frame.
-        tcp_orientation: ``(4,)`` scalar-last rotation of the TCP frame in the link frame.
-    """
-
-    urdf: Path
-    finger_joints: tuple[str, str]
-    finger_joint_indices: tuple[int, int]
-    max_opening: float = _MAX_OPENING
-    finger_depth: float = _FINGER_DEPTH
-    tcp_position: tuple[float, float, float] = (0.0, 0.0, _FINGER_TIP_Z - _FINGER_DEPTH / 2)
-    tcp_orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "urdf", Path(self.urdf))
-        if len(self.finger_joints) != 2 or len(set(self.finger_joints)) != 2:
-            raise ValueError(f"a hand needs two distinct finger joints, got {self.finger_joints}")
-        if len(self.finger_joint_indices) != 2 or len(set(self.finger_joint_indices)) != 2:
-            raise ValueError(
-                f"a hand needs two distinct finger joint indices, got {self.finger_joint_indices}")
-        if not (math.isfinite(self.max_opening) and self.max_opening > 0):
-            raise ValueError(f"max_opening must be positive, got {self.max_opening}")
-        if not (math.isfinite(self.finger_depth) and self.finger_depth > 0):
-            raise ValueError(f"finger_depth must be positive, got {self.finger_depth}")
-        if len(self.tcp_position) != 3 or not np.isfinite(self.tcp_position).all():
-            raise ValueError(f"tcp_position must be 3 finite numbers, got {self.tcp_position}")
-        if len(self.tcp_orientation) != 4 or abs(np.linalg.norm(self.tcp_orientation) - 1) > 1e-6:
-            raise ValueError("tcp_orientation must be a unit quaternion (x, y, z, w), "
-                             f"got {self.tcp_orientation}")
-
-    @property
-    def T_link_tcp(self) -> np.ndarray:
-        """``(4, 4)`` pose of the TCP in the URDF base link frame."""
-        return pose_matrix(self.tcp_position, self.tcp_orientation)
-
-
-def _shipped_hand_urdf() -> Path:
-    ref = resources.files("sbi_grasp").joinpath("assets", "hand", "hand.urdf")
-    path = Path(str(ref))
-    if not path.is_file():
-        raise FileNotFoundError(f"the shipped hand URDF is missing from the installation: {ref}")
-    return path
-
-
-def _prismatic_joints(urdf: Path) -> tuple[tuple[str, str], tuple[int, int]]:
-    """Names and pybullet indices of the two prismatic joints of a flat hand URDF."""
-    try:
-        root = ET.parse(urdf).getroot()
-    except ET.ParseError as err:
-        raise ValueError(f"hand URDF {urdf} is not valid XML: {err}") from err
-    joints = root.findall("joint")
-    found = [(j.get("name"), i) for i, j in enumerate(joints) if j.get("type") == "prismatic"]
-    if len(found) != 2:
-        raise ValueError(f"hand URDF {urdf} must have exactly two prismatic finger joints, "
-                         f"found {len(found)}")
-    (n0, i0), (n1, i1) = found
-    return (n0, n1), (i0, i1)
-
-
-def panda_hand(path: str | Path | None = None) -> HandSpec:
-    """The Panda hand with VGN's dimensions (opening 0.08 m, finger depth 0.05 m).
-
-    Args:
-        path: a hand URDF in VGN's layout (``panda/hand.urdf``). ``None`` reads the environment
-            variable ``SBI_GRASP_HAND`` and, when it is unset or empty, uses the box-primitive
-            hand shipped in ``sbi_grasp/assets/hand/``.
-
-    Returns:
-        The hand's :class:`HandSpec`; the TCP is half the finger depth behind the finger tips.
-    """
-    if path is None:
-        path = os.environ.get(HAND_ENV_VAR) or None
-        if path is None:
-            path = _shipped_hand_urdf()
-        elif not Path(path).is_file():
-            raise FileNotFoundError(f"{HAND_ENV_VAR}={path!r} does not name a hand URDF")
-    if not isinstance(path, str | Path):
-        raise TypeError(f"hand path must be a str or Path, got {type(path).__name__}")
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"hand URDF not found: {path}")
-    names, indices = _prismatic_joints(path)
-    return HandSpec(urdf=path, finger_joints=names, finger_joint_indices=indices)
 
 
 @dataclass(frozen=True)
@@ -448,7 +346,8 @@ class GraspSimulator:
 
     def execute(self, h: np.ndarray | torch.Tensor, object_ids: Sequence[int], *,
                 finger_force: float, lateral_friction: float,
-                spinning_friction: float, keep_state: bool = False) -> GraspOutcomes:
+                spinning_friction: float, keep_state: bool = False,
+                allow_contact: bool = False) -> GraspOutcomes:
         """Run N grasps on the current scene, each from the same snapshot of the world.
 
         Args:
@@ -461,6 +360,9 @@ class GraspSimulator:
             keep_state: leave the world as the (single) grasp left it — objects pushed or
                 lifted stay so, the hand is parked — instead of restoring it; for
                 sequential tasks such as clutter removal.
+            allow_contact: VGN's clutter-removal rule: a hand that touches something on the
+                approach (after a contact-free pregrasp) stops at the last contact-free step
+                and closes there, instead of failing with ``collision_approach``.
 
         Returns:
             The outcomes; unless ``keep_state``, the world is left as it was before the call.
@@ -499,7 +401,8 @@ class GraspSimulator:
                 T_ws_tcp = np.eye(4)
                 T_ws_tcp[:3, :3], T_ws_tcp[:3, 3] = R[i], x[i]
                 near = [others[k] for k in np.flatnonzero(candidates[i])]
-                code, body, used = self._grasp(T_ws_tcp, near, objects, finger_force)
+                code, body, used = self._grasp(T_ws_tcp, near, objects, finger_force,
+                                               allow_contact)
                 reason[i], grasped[i], steps[i] = code, body, used
                 success[i] = code == SUCCESS
         finally:
@@ -520,7 +423,7 @@ class GraspSimulator:
                 & (aabbs[None, :, 0] <= hi[:, None] + tol).all(-1))
 
     def _grasp(self, T_ws_tcp: np.ndarray, near: list[int], objects: list[int],
-               finger_force: float) -> tuple[int, int, int]:
+               finger_force: float, allow_contact: bool = False) -> tuple[int, int, int]:
         """One grasp from the restored snapshot → (reason code, grasped body, physics steps)."""
         p, proto = self._p, self.protocol
         tol = proto.contact_tolerance
@@ -528,12 +431,18 @@ class GraspSimulator:
         approach = T_ws_tcp[:3, 2]
         n_checks = max(1, math.ceil(proto.pregrasp_distance / proto.approach_step))
         if near:
+            T_free = T_ws_tcp
             for k in range(n_checks + 1):
                 T = T_ws_tcp.copy()
                 T[:3, 3] -= (1 - k / n_checks) * proto.pregrasp_distance * approach
                 p.resetBasePositionAndOrientation(self.body, *self._com_pose(T))
                 if self._touching(near, tol):
-                    return (COLLISION_PREGRASP if k == 0 else COLLISION_APPROACH), -1, 0
+                    if k == 0 or not allow_contact:
+                        return (COLLISION_PREGRASP if k == 0 else COLLISION_APPROACH), -1, 0
+                    T_ws_tcp = T_free  # the hand stops where the approach met something
+                    p.resetBasePositionAndOrientation(self.body, *self._com_pose(T_ws_tcp))
+                    break
+                T_free = T
         else:
             p.resetBasePositionAndOrientation(self.body, *self._com_pose(T_ws_tcp))
         if self.protocol.kinematic_empty_check and not self._closing_meets_something(near):

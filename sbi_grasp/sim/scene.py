@@ -25,6 +25,22 @@ One draw ``z ~ p(z)`` (paper, section IV-A), in the order the random numbers are
   objects on VGN's packed sets (about 4.9 with 200 attempts); ``n_requested`` and ``n_objects``
   record both.
 
+Pile scenes (``scenario="pile"``, VGN's second benchmark, ``ClutterRemovalSim.
+generate_pile_scene``). After the same draws of N, the table pose, μ, γ, f and the noise seed, an
+open box without a floor (four walls of 3.9 mm, inner width ``PILE_BOX_INNER_WIDTH`` = 0.252 m,
+height 0.13 m: VGN's ``setup/box.urdf`` at its scale 1.3, built here from box primitives) stands
+centred on the table, aligned with the table frame. N objects are then dropped one after the
+other, each with a mesh drawn uniformly from the set, a scale factor (see below), a uniformly
+random orientation and a position ``(u, v) ~ U(−0.05, 0.05)²`` in F_T (VGN's middle third of the
+workspace), 0.2 m above the table top; after each drop physics runs until the objects rest
+(at most ``PILE_DROP_STEPS`` steps, VGN's 1 s). Then the box is removed, the heap settles and
+objects outside the workspace are removed, as for packed scenes. VGN draws the scale factor of
+pile objects from U(0.8, 1.0) (``VGN_PILE_SCALE``) instead of the packed U(0.7, 0.9): a set whose
+``scale_range`` is that packed default (a :class:`~sbi_grasp.sim.assets.UrdfFolder` as created by
+default) is scaled by U(0.8, 1.0) in pile scenes; a set with another range keeps its own. An
+object whose largest extent at the largest scale exceeds the box's inner width cannot be dropped
+into it and raises ``ValueError`` naming it.
+
 The settled object poses are part of the record, so a scene is rebuilt exactly from its latent
 (:meth:`Scene.from_latent`) without re-running the placement.
 
@@ -60,7 +76,7 @@ from sbi_grasp.geometry import (
     pose_inverse,
     pose_matrix,
 )
-from sbi_grasp.sim.assets import ObjectSet, ObjectSpec
+from sbi_grasp.sim.assets import VGN_PACKED_SCALE, ObjectSet, ObjectSpec
 from sbi_grasp.sim.world import World
 
 __all__ = [
@@ -71,8 +87,26 @@ __all__ = [
     "TABLE_LATERAL_FRICTION",
     "PLACEMENT_HALF_WIDTH",
     "DEFAULT_PLACEMENT_ATTEMPTS",
+    "SCENARIOS",
+    "VGN_PILE_SCALE",
+    "PILE_BOX_INNER_WIDTH",
+    "PILE_DROP_STEPS",
+    "check_scenario",
+    "pile_scale_range",
+    "DYNAMICS",
+    "VGN_DYNAMICS",
+    "check_dynamics",
 ]
 
+#: Grasp dynamics a scene can be executed under (:meth:`Scene.use_dynamics`).
+DYNAMICS = ("vgn", "prior")
+#: The clutter-removal benchmark's contact parameters, as VGN's URDFs set them: its Panda hand's
+#: fingers (``panda/hand.urdf``: lateral friction 1.0, spinning friction 0.1, finger joints'
+#: effort limit 20 N) and its objects (``packed/*/X.urdf``: lateral friction 1.0, no spinning
+#: friction, i.e. pybullet's 0).
+VGN_DYNAMICS = {"finger_force": 20.0, "finger_lateral_friction": 1.0,
+                "finger_spinning_friction": 0.1, "object_lateral_friction": 1.0,
+                "object_spinning_friction": 0.0}
 #: Half-extents (m) of the table box; its top is at z = TABLE_HEIGHT and its bottom at z = 0.
 TABLE_HALF_EXTENTS = (0.25, 0.25, TABLE_HEIGHT / 2)
 #: Lateral friction of the table (VGN's plane).
@@ -81,6 +115,18 @@ TABLE_LATERAL_FRICTION = 0.5
 PLACEMENT_HALF_WIDTH = 0.07
 #: VGN's placement budget for packed scenes.
 DEFAULT_PLACEMENT_ATTEMPTS = 12
+#: The scene layouts :func:`build_scene` can draw.
+SCENARIOS = ("packed", "pile")
+#: VGN's per-placement scale factor range for pile scenes.
+VGN_PILE_SCALE = (0.8, 1.0)
+#: Inner width (m) of the open box pile objects are dropped into (VGN's box at scale 1.3).
+PILE_BOX_INNER_WIDTH = 0.252
+_PILE_WALL = 0.0039
+_PILE_BOX_HEIGHT = 0.13
+_PILE_DROP_HEIGHT = 0.2
+_PILE_DROP_HALF_WIDTH = 0.05
+#: Bound on the physics steps after each pile drop (1 s at 240 Hz, VGN's timeout).
+PILE_DROP_STEPS = 240
 _DROP_GAP = 0.002
 _SETTLE_CHECK_STEPS = 10
 _TABLE_XY_STD = 0.008
@@ -105,6 +151,7 @@ class SceneLatent:
         noise_seed: seed of the depth-noise draw.
         n_requested: number of objects asked for.
         placement_attempts: the placement budget used.
+        scenario: the layout, one of :data:`SCENARIOS`.
     """
 
     object_names: tuple[str, ...]
@@ -118,8 +165,10 @@ class SceneLatent:
     noise_seed: int
     n_requested: int
     placement_attempts: int = DEFAULT_PLACEMENT_ATTEMPTS
+    scenario: str = "packed"
 
     def __post_init__(self) -> None:
+        check_scenario(self.scenario)
         n = len(self.object_names)
         for name in ("urdf_paths", "scales", "object_poses"):
             if len(getattr(self, name)) != n:
@@ -184,7 +233,8 @@ class SceneLatent:
         unknown = set(d) - names - {"n_objects"}
         if unknown:
             raise ValueError(f"SceneLatent.from_dict: unknown keys {sorted(unknown)}")
-        missing = {f.name for f in fields(cls) if f.name != "placement_attempts"} - set(d)
+        optional = {"placement_attempts", "scenario"}
+        missing = {f.name for f in fields(cls) if f.name not in optional} - set(d)
         if missing:
             raise ValueError(f"SceneLatent.from_dict: missing keys {sorted(missing)}")
         kwargs = {k: d[k] for k in names if k in d}
@@ -199,6 +249,7 @@ class SceneLatent:
             spinning_friction=float(kwargs.pop("spinning_friction")),
             noise_seed=int(kwargs.pop("noise_seed")),
             n_requested=int(kwargs.pop("n_requested")),
+            scenario=str(kwargs.pop("scenario", "packed")),
             **{k: int(v) for k, v in kwargs.items()},
         )
         if "n_objects" in d and int(d["n_objects"]) != latent.n_objects:
@@ -208,7 +259,7 @@ class SceneLatent:
 
 
 class Scene:
-    """A settled packed scene living in a :class:`World`.
+    """A settled packed or pile scene living in a :class:`World`.
 
     Attributes:
         world: the world holding the bodies.
@@ -271,15 +322,39 @@ class Scene:
         return [parts[0] if len(parts) == 1 else trimesh.util.concatenate(parts)
                 for parts in self.posed_parts()]
 
-    def grasp_dynamics(self) -> dict[str, float]:
+    def grasp_dynamics(self, dynamics: str = "prior") -> dict[str, float]:
         """Keyword arguments of ``GraspSimulator.execute`` for this scene.
 
-        pybullet multiplies the friction coefficients of the two bodies in contact. The objects
-        carry the scene's μ and γ, so the finger pads get coefficients of 1: the pair
-        coefficients of a finger-object contact are then exactly the latent's μ and γ.
+        pybullet combines the two bodies of a contact as μ_pair = μ_a μ_b and
+        γ_pair = γ_a μ_b + γ_b μ_a. ``"prior"``: the objects carry the latent's μ and γ and the
+        finger pads 1 and 1, so a finger–object pair gets the latent's μ (and γ_pair = μ + γ).
+        ``"vgn"``: the pads get VGN's 1.0 and 0.1 (:data:`VGN_DYNAMICS`) and the fingers VGN's
+        20 N; with the objects' 1.0 and 0 (:meth:`use_dynamics`) the pair has μ = 1.0 and
+        γ = 0.1.
         """
+        check_dynamics(dynamics)
+        if dynamics == "vgn":
+            return {"finger_force": VGN_DYNAMICS["finger_force"],
+                    "lateral_friction": VGN_DYNAMICS["finger_lateral_friction"],
+                    "spinning_friction": VGN_DYNAMICS["finger_spinning_friction"]}
         return {"finger_force": self.latent.finger_force, "lateral_friction": 1.0,
                 "spinning_friction": 1.0}
+
+    def use_dynamics(self, dynamics: str) -> dict[str, float]:
+        """Give the objects the friction of ``dynamics`` (see :meth:`grasp_dynamics`).
+
+        ``"prior"`` sets the latent's μ and γ (as the scene was built), ``"vgn"`` VGN's object
+        coefficients. Returns :meth:`grasp_dynamics` ``(dynamics)``.
+        """
+        check_dynamics(dynamics)
+        if dynamics == "vgn":
+            mu = VGN_DYNAMICS["object_lateral_friction"]
+            gamma = VGN_DYNAMICS["object_spinning_friction"]
+        else:
+            mu, gamma = self.latent.lateral_friction, self.latent.spinning_friction
+        for body in self.object_ids:
+            self.world.p.changeDynamics(body, -1, lateralFriction=mu, spinningFriction=gamma)
+        return self.grasp_dynamics(dynamics)
 
     def remove_object(self, body_id: int) -> None:
         """Remove an object (e.g. one that was grasped) from the world and the scene."""
@@ -298,16 +373,19 @@ class Scene:
 def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
                 n_objects: int | None = None,
                 placement_attempts: int = DEFAULT_PLACEMENT_ATTEMPTS, *,
-                clearance: float = 0.001, settle_max_steps: int = 480,
-                settle_tolerance: float = 0.01) -> Scene:
-    """Draw z ~ p(z) and build its settled packed scene in ``world`` (cleared first).
+                scenario: str = "packed", clearance: float = 0.001,
+                settle_max_steps: int = 480, settle_tolerance: float = 0.01) -> Scene:
+    """Draw z ~ p(z) and build its settled packed or pile scene in ``world`` (cleared first).
 
     Args:
         world: the world to build in.
         object_set: where meshes are drawn from.
         rng: the only source of randomness.
         n_objects: fixed number of objects, or ``None`` for ``N ~ Pois(4) + 1``.
-        placement_attempts: the placement budget (VGN: 12).
+        placement_attempts: the placement budget of packed scenes (VGN: 12); pile scenes drop
+            all N objects.
+        scenario: ``"packed"`` (objects stood upright side by side) or ``"pile"`` (dropped into
+            a box that is then removed); see the module docstring.
         clearance: a placed object must be at least this far (m) from those already placed.
         settle_max_steps: bound on the physics steps of one settling phase.
         settle_tolerance: objects rest when every base speed (m/s, and rad/s for the angular
@@ -315,7 +393,11 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
 
     Returns:
         the scene; ``scene.latent`` holds z with the settled poses.
+
+    Raises:
+        ValueError: an unknown ``scenario``; in pile scenes, an object too large for the box.
     """
+    check_scenario(scenario)
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if not isinstance(object_set, ObjectSet):
@@ -340,9 +422,48 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
     world.reset()
     table_id = _add_table(world, table_pose)
     T_ws_table = _table_matrix(table_pose)
-    low, high = object_set.scale_range
     ids: list[int] = []
     specs: dict[int, ObjectSpec] = {}
+    if scenario == "pile":
+        _drop_pile(world, object_set, rng, n_requested, T_ws_table, mu, gamma, ids, specs,
+                   settle_tolerance)
+    else:
+        _place_packed(world, object_set, rng, n_requested, placement_attempts, T_ws_table,
+                      table_pose, mu, gamma, clearance, ids, specs)
+    _settle_and_prune(world, ids, specs, settle_max_steps, settle_tolerance)
+
+    poses = [_link_pose(world, b, specs[b]) for b in ids]
+    latent = SceneLatent(
+        object_names=tuple(specs[b].name for b in ids),
+        urdf_paths=tuple(str(specs[b].urdf) for b in ids),
+        scales=tuple(float(specs[b].scale) for b in ids),
+        object_poses=tuple(tuple(float(x) for x in p) for p in poses),
+        table_pose=table_pose, finger_force=finger_force, lateral_friction=mu,
+        spinning_friction=gamma, noise_seed=noise_seed, n_requested=n_requested,
+        placement_attempts=int(placement_attempts), scenario=scenario)
+    return Scene(world, latent, ids, table_id, specs)
+
+
+def check_dynamics(dynamics: object) -> str:
+    """``dynamics`` if it names one of :data:`DYNAMICS`, else a ``ValueError``."""
+    if not isinstance(dynamics, str) or dynamics not in DYNAMICS:
+        raise ValueError(f"unknown dynamics {dynamics!r}; choose one of {', '.join(DYNAMICS)}")
+    return dynamics
+
+
+def check_scenario(scenario: object) -> str:
+    """``scenario`` if it names a layout of :data:`SCENARIOS`, else a ``ValueError``."""
+    if not isinstance(scenario, str) or scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of {', '.join(SCENARIOS)}")
+    return scenario
+
+
+def _place_packed(world: World, object_set: ObjectSet, rng: np.random.Generator,
+                  n_requested: int, placement_attempts: int, T_ws_table: np.ndarray,
+                  table_pose: Sequence[float], mu: float, gamma: float, clearance: float,
+                  ids: list[int], specs: dict[int, ObjectSpec]) -> None:
+    """VGN's packed placement: upright objects, rejected when too close to placed ones."""
+    low, high = object_set.scale_range
     for _ in range(placement_attempts):
         if len(ids) >= n_requested:
             break
@@ -361,18 +482,76 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
             continue
         ids.append(body)
         specs[body] = spec
-    _settle_and_prune(world, ids, specs, settle_max_steps, settle_tolerance)
 
-    poses = [_link_pose(world, b, specs[b]) for b in ids]
-    latent = SceneLatent(
-        object_names=tuple(specs[b].name for b in ids),
-        urdf_paths=tuple(str(specs[b].urdf) for b in ids),
-        scales=tuple(float(specs[b].scale) for b in ids),
-        object_poses=tuple(tuple(float(x) for x in p) for p in poses),
-        table_pose=table_pose, finger_force=finger_force, lateral_friction=mu,
-        spinning_friction=gamma, noise_seed=noise_seed, n_requested=n_requested,
-        placement_attempts=int(placement_attempts))
-    return Scene(world, latent, ids, table_id, specs)
+
+def pile_scale_range(object_set: ObjectSet) -> tuple[float, float]:
+    """The per-placement scale factor range of ``object_set`` in pile scenes."""
+    rng_ = tuple(float(v) for v in object_set.scale_range)
+    return VGN_PILE_SCALE if rng_ == tuple(VGN_PACKED_SCALE) else rng_
+
+
+def _drop_pile(world: World, object_set: ObjectSet, rng: np.random.Generator,
+               n_requested: int, T_ws_table: np.ndarray, mu: float, gamma: float,
+               ids: list[int], specs: dict[int, ObjectSpec], tolerance: float) -> None:
+    """VGN's pile: drop objects into an open box on the table, then take the box away."""
+    low, high = pile_scale_range(object_set)
+    walls = _add_pile_box(world, T_ws_table)
+    for _ in range(n_requested):
+        base = object_set.objects[int(rng.integers(len(object_set.objects)))]
+        _check_fits_box(base, high)
+        spec = base.with_scale(base.scale * float(rng.uniform(low, high)))
+        u, v = rng.uniform(-_PILE_DROP_HALF_WIDTH, _PILE_DROP_HALF_WIDTH, 2)
+        quat = _random_quaternion(rng)
+        position = T_ws_table[:3, :3] @ np.array([u, v, _PILE_DROP_HEIGHT]) + T_ws_table[:3, 3]
+        body = _load_object(world, spec, np.concatenate([position, quat]), mu, gamma)
+        ids.append(body)
+        specs[body] = spec
+        for _ in range(0, PILE_DROP_STEPS, _SETTLE_CHECK_STEPS):
+            world.step(_SETTLE_CHECK_STEPS)
+            if all(_resting(world, b, tolerance) for b in ids):
+                break
+    for wall in walls:
+        world.remove_body(wall)
+
+
+def _check_fits_box(spec: ObjectSpec, largest_factor: float) -> None:
+    extents = spec.load_collision_mesh().extents * largest_factor
+    if extents.max() > PILE_BOX_INNER_WIDTH:
+        raise ValueError(
+            f"object {spec.name!r} ({spec.urdf}) is too large for the pile box: its largest "
+            f"extent at scale {spec.scale * largest_factor:.3g} is {extents.max():.3f} m, the "
+            f"box is {PILE_BOX_INNER_WIDTH} m wide inside")
+
+
+def _random_quaternion(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly distributed unit quaternion (scalar last)."""
+    q = rng.normal(size=4)
+    return q / np.linalg.norm(q)
+
+
+def _add_pile_box(world: World, T_ws_table: np.ndarray) -> list[int]:
+    """Four static walls of an open box centred on the table top, in the table frame."""
+    p = world.p
+    half_in = PILE_BOX_INNER_WIDTH / 2
+    t, h = _PILE_WALL / 2, _PILE_BOX_HEIGHT / 2
+    quat = matrix_to_quat(T_ws_table[:3, :3]).tolist()
+    walls = []
+    for axis in (0, 1):
+        for sign in (-1.0, 1.0):
+            half = [half_in + _PILE_WALL, half_in + _PILE_WALL, h]
+            half[axis] = t
+            centre = np.zeros(3)
+            centre[axis] = sign * (half_in + t)
+            centre[2] = h
+            shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half)
+            visual = p.createVisualShape(p.GEOM_BOX, halfExtents=half,
+                                         rgbaColor=[1.0, 1.0, 1.0, 0.5])
+            position = T_ws_table[:3, :3] @ centre + T_ws_table[:3, 3]
+            walls.append(p.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                           baseVisualShapeIndex=visual,
+                                           basePosition=position.tolist(),
+                                           baseOrientation=quat))
+    return walls
 
 
 # --------------------------------------------------------------------------- helpers

@@ -8,7 +8,11 @@ worlds live side by side in one process (one per worker).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import contextlib
+import ctypes
+import os
+import sys
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +20,34 @@ import pybullet
 from pybullet_utils.bullet_client import BulletClient
 
 __all__ = ["World"]
+
+
+def _flush_c_stdio() -> None:
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError, TypeError):
+        pass
+
+
+@contextlib.contextmanager
+def _quiet_stdout() -> Iterator[None]:
+    """Send file descriptor 1 to the null device meanwhile: pybullet's C code prints an
+    ``argv[0]=`` line (and its build time) on every connection."""
+    try:
+        sys.stdout.flush()
+    except (AttributeError, OSError, ValueError):
+        pass
+    saved = os.dup(1)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        _flush_c_stdio()  # what pybullet printed on import and C's stdio still buffers
+        yield
+    finally:
+        _flush_c_stdio()
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(null)
 
 
 class World:
@@ -36,7 +68,8 @@ class World:
         self.dt = dt
         self.gravity = gravity
         self.solver_iterations = solver_iterations
-        self.p = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
+        with _quiet_stdout():
+            self.p = BulletClient(connection_mode=pybullet.GUI if gui else pybullet.DIRECT)
         self._configure()
 
     def _configure(self) -> None:

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from inference.snre import SNREConfig, load_run, run_snre
+from inference.models_store import shipped_model_dir
+from inference.snre import PRESETS, RunProposal, SNREConfig, load_run, run_snre
 
 
 @pytest.mark.slow
@@ -69,3 +70,50 @@ def test_bad_settings():
         run_snre(rounds=1, preset="huge")
     with pytest.raises(ValueError, match="no model file"):
         SNREConfig(model="no_such_model")
+
+
+def _run_dir_of_shipped(root, model: str, rounds: int):
+    """A run directory holding a shipped model's networks: what :class:`RunProposal` reads."""
+    src = shipped_model_dir(model)
+    (root / "occupancy").mkdir(parents=True)
+    shutil.copy(src / "occupancy.pt", root / "occupancy" / "net.pt")
+    for t in range(rounds):
+        (root / f"round-{t}").mkdir()
+        shutil.copy(src / f"ratio-{t}.pt", root / f"round-{t}" / "ratio.pt")
+    return root
+
+
+@pytest.mark.slow
+def test_p1_from_a_trained_round_succeeds_more_often_than_p0(tmp_path):
+    """SNRE's proposals on the same held-out scenes: p_1 = p_0 · r̂_0 (GeodesicHMC with the
+    smoke preset's chains, as a run draws round 1) against p_0, with the shipped 4-DoF model's
+    round-0 ensemble, every grasp executed in the simulator.
+
+    Tolerance: one-sided Fisher exact test at α = 1e-3. The shipped model's Table II (30 scenes
+    × 150 grasps) has p_0 at 3.6 % and p_1 at 27.8 %; on 4 × 40 grasps each that is about 6
+    against 44 successes (p ≈ 1e-9), so the test has room for scene-to-scene spread and fails
+    only when p_1 has lost most of its advantage.
+    """
+    from scipy.stats import fisher_exact
+
+    from sbi_grasp.data.generate import SimulationConfig, load_dataset, simulate
+
+    run = _run_dir_of_shipped(tmp_path / "run", "topdown_4dof", rounds=1)
+    config = SNREConfig(**{**PRESETS["smoke"], "model": "topdown_4dof"})
+    sim = SimulationConfig(scenes=4, grasps_per_scene=40, seed=11, split="test",
+                           occupancy_uniform=0, occupancy_surface=0)
+    counts = {}
+    for t in (0, 1):
+        out = simulate(sim, tmp_path / f"p{t}", proposal=RunProposal(run, t, config),
+                       progress=False)
+        data = load_dataset(out)
+        # Top-down grasps: the approach axis R(q) e_z points straight down.
+        from sbi_grasp.geometry import quat_to_matrix
+
+        approach = quat_to_matrix(data["grasps"].reshape(-1, 7)[:, 3:])[:, :, 2]
+        np.testing.assert_allclose(approach, np.tile([0.0, 0.0, -1.0], (len(approach), 1)),
+                                   atol=1e-5)
+        counts[t] = (int(data["success"].sum()), int(data["success"].size))
+    (s0, n0), (s1, n1) = counts[0], counts[1]
+    _, p_value = fisher_exact([[s1, n1 - s1], [s0, n0 - s0]], alternative="greater")
+    assert s1 / n1 > s0 / n0 and p_value < 1e-3, (counts, p_value)

@@ -43,9 +43,9 @@ def test_short_evaluation_with_the_shipped_model(tmp_path):
         r = results[name]
         rounds = r["seeds"][0]["rounds"]
         assert len(rounds) == 2
-        attempts = sum(x["attempts"] for x in rounds)
-        successes = sum(x["successes"] for x in rounds)
-        assert r["gsr_mean"] == pytest.approx(100 * successes / max(attempts, 1))
+        attempts = sum(len(x["attempts"]) for x in rounds)
+        successes = sum(a["outcome"] == "success" for x in rounds for a in x["attempts"])
+        assert r["gsr"]["estimate"] == pytest.approx(100 * successes / max(attempts, 1))
         assert all(x["removed"] <= x["placed"] for x in rounds)
 
 
@@ -78,9 +78,163 @@ def test_evaluation_workers_give_the_same_results(tmp_path):
         results = json.loads(out.read_text())["results"]
         assert set(results) == {"heuristic", "heuristic+cc"}
         # Timings differ between runs; everything the simulator decided must not.
-        records[workers] = {k: [[{f: r[f] for f in ("placed", "attempts", "successes",
-                                                    "removed", "stop", "reasons")}
+        records[workers] = {k: [[{**r, "attempts": [{f: a[f] for f in a if f != "plan_seconds"}
+                                                    for a in r["attempts"]]}
                                  for r in seed["rounds"]] for seed in v["seeds"]]
                             for k, v in results.items()}
         assert all(len(v) == 2 for v in records[workers].values())
     assert records[1] == records[2]
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def _invoke(args, env=None):
+    from click.testing import CliRunner
+
+    from sbi_grasp.cli import main
+
+    return CliRunner(env=env).invoke(main, args)
+
+
+def _one_error_line(res) -> str:
+    """The single stderr line of a failed command (what a user sees)."""
+    assert res.exit_code != 0
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), res.stderr
+    return lines[0]
+
+
+def test_every_command_error_is_one_line_and_debug_shows_the_traceback(tmp_path):
+    import click
+
+    from sbi_grasp.cli import main
+
+    @click.command()
+    def boom():
+        raise KeyError("missing thing")
+
+    main.add_command(boom)  # a command added later by anyone gets the same treatment
+    try:
+        line = _one_error_line(_invoke(["boom"]))
+        assert "KeyError" in line and "missing thing" in line and "--debug" in line
+        for args, env in ((["--debug", "boom"], None), (["boom"], {"SBI_GRASP_DEBUG": "1"})):
+            res = _invoke(args, env)
+            assert isinstance(res.exception, KeyError)
+    finally:
+        del main.commands["boom"]
+    # The same through a real process: one line, exit status 1, no traceback.
+    (tmp_path / "notes.npy").write_text("x y z")
+    res = _run(["plan", str(tmp_path / "notes.npy")], cwd=tmp_path)
+    assert res.returncode == 1 and "Traceback" not in res.stderr
+    assert res.stderr.strip().splitlines()[-1] == (
+        f"Error: {tmp_path / 'notes.npy'} is not a .npy array (numpy.save's format)")
+    res = _run(["--debug", "plan", str(tmp_path / "notes.npy")], cwd=tmp_path)
+    assert res.returncode == 1 and "Traceback" in res.stderr
+
+
+def test_plan_refuses_clouds_it_cannot_plan_on(tmp_path):
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(0, 0.3, (4000, 2)), np.full(4000, 0.052)]
+    few = np.concatenate([table, rng.uniform([0.1, 0.1, 0.07], [0.2, 0.2, 0.1], (40, 3))])
+    cases = {"table.npy": (table, "nothing above the table"),
+             "few.npy": (few, "holds 40 distinct object points above the table; planning "
+                              "needs at least 256"),
+             "flat.npy": (np.ones((10, 2)), "a point cloud is (N, 3)"),
+             "objects.npy": (np.array([None, 1], dtype=object), "holds Python objects")}
+    for name, (array, message) in cases.items():
+        np.save(tmp_path / name, array, allow_pickle=True)
+        assert message in _one_error_line(_invoke(["plan", str(tmp_path / name)])), name
+    np.savez(tmp_path / "cloud.npz", points=table)
+    assert ".npz archive" in _one_error_line(_invoke(["plan", str(tmp_path / "cloud.npz")]))
+    assert "--depth needs --intrinsics and --camera-pose" in _invoke(
+        ["plan", "--depth", str(tmp_path / "table.npy")]).stderr
+    assert "expected 4 comma-separated numbers" in _invoke(
+        ["plan", "--depth", str(tmp_path / "table.npy"), "--intrinsics", "1,2,3",
+         "--camera-pose", "0,0,1,1,0,0,0"]).stderr
+
+
+def test_plan_names_a_corrupted_model_file(tmp_path):
+    import shutil
+
+    from inference.models_store import shipped_model_dir
+
+    models = tmp_path / "model"
+    shutil.copytree(shipped_model_dir("packed_6dof"), models)
+    occ = models / "occupancy.pt"
+    data = bytearray(occ.read_bytes())
+    for i in range(16):
+        data[len(data) // 2 + 101 * i] ^= 0xFF
+    occ.write_bytes(bytes(data))
+    rng = np.random.default_rng(0)
+    np.save(tmp_path / "cloud.npy", rng.uniform([0.12, 0.12, 0.07], [0.18, 0.16, 0.12],
+                                                (2048, 3)))
+    line = _one_error_line(_invoke(["plan", str(tmp_path / "cloud.npy"), "--model-dir",
+                                    str(models)]))
+    assert str(occ) in line and "corrupted" in line
+
+
+def test_demo_gui_without_a_display_fails_at_once(tmp_path):
+    line = _one_error_line(_invoke(["demo", "--gui", "--out", str(tmp_path)],
+                                   env={"DISPLAY": None}))
+    assert "$DISPLAY is not set" in line
+    line = _one_error_line(_invoke(["demo", "--gui", "--planner", "heuristic", "--out",
+                                    str(tmp_path)], env={"DISPLAY": ":87"}))
+    assert "no X server answers at $DISPLAY=':87'" in line
+    assert not (tmp_path / "scene.png").exists()
+
+
+def test_every_option_says_what_it_does():
+    import click
+
+    from sbi_grasp.cli import main
+
+    for name in ("simulate", "train", "plan", "demo", "report"):
+        for param in main.commands[name].params:
+            if isinstance(param, click.Option):
+                assert param.help and len(param.help) > 10, f"{name} {param.opts}"
+    for param in main.params:
+        assert not isinstance(param, click.Option) or param.help, param.opts
+    text = _invoke(["train", "--help"]).output
+    assert "0 trains the occupancy network only" in " ".join(text.split())
+
+
+def test_simulate_progress_names_the_folder_and_pybullet_is_quiet(tmp_path):
+    res = _run(["simulate", "--scenes", "1", "--grasps-per-scene", "2", "--n-objects", "1",
+                "--occupancy-uniform", "8", "--occupancy-surface", "8", "--out", "D"],
+               cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "simulate D:" in res.stderr and "simulate /D" not in res.stderr
+    assert "argv[0]" not in res.stdout + res.stderr
+    assert (tmp_path / "D" / "dataset.json").exists()
+    # A corrected rerun after a failed one is not refused: the failure left no manifest.
+    res = _run(["simulate", "--scenes", "1", "--objects", str(tmp_path / "nowhere"), "--out",
+                "E"], cwd=tmp_path)
+    assert "object folder not found" in _last_line(res)
+    assert not (tmp_path / "E" / "dataset.json").exists()
+
+
+def _last_line(res) -> str:
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    return res.stderr.strip().splitlines()[-1]
+
+
+@pytest.mark.slow
+def test_plan_a_depth_image_from_the_demo_view(tmp_path):
+    view = tmp_path / "view"
+    res = _run(["demo", "--planner", "heuristic", "--out", str(tmp_path / "demo"),
+                "--save-view", str(view)], cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    intrinsics = (view / "intrinsics.txt").read_text().strip()
+    pose = (view / "camera_pose.txt").read_text().strip()
+    for depth in ("depth.png", "depth.npy"):
+        res = _invoke(["plan", "--depth", str(view / depth), "--intrinsics", intrinsics,
+                       f"--camera-pose={pose}", "--samples", "0", "--out",
+                       str(tmp_path / "plan.npz")])
+        assert res.exit_code == 0, res.output
+        with np.load(tmp_path / "plan.npz") as f:
+            plan = dict(f)
+        assert plan["points"].shape == (2048, 3) and plan["grasp"].shape == (7,)
+        assert (plan["ranked"][:, 2] >= 0.05).all()
+        # The grasp is near the objects the camera saw (within the hand's reach of 10 cm).
+        assert np.linalg.norm(plan["points"] - plan["grasp"][:3], axis=1).min() < 0.1

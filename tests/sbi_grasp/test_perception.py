@@ -12,12 +12,20 @@ import trimesh
 
 from sbi_grasp.geometry import Workspace
 from sbi_grasp.perception import (
+    MIN_OBJECT_POINTS,
+    EmptyCloudError,
+    TooFewPointsError,
+    camera_pose_matrix,
     check_point_cloud,
+    cloud_from_depth,
     depth_to_points,
     object_points,
     occupancy_labels,
     occupancy_samples,
     point_cloud,
+    prepare_cloud,
+    read_cloud,
+    read_depth,
     resample_points,
     sample_surface,
     table_depth_scale,
@@ -147,7 +155,7 @@ def test_empty_table_is_an_error(table_world):
     T = look_at((0.5, -0.2, 0.5), (0.15, 0.15, 0.05))
     depth = render_depth(table_world, intr, T)
     assert (depth > 0).mean() > 0.5  # the table is seen ...
-    with pytest.raises(ValueError, match="no points"):  # ... and removed
+    with pytest.raises(EmptyCloudError, match="no points"):  # ... and removed
         point_cloud(depth, intr.K, T, np.random.default_rng(0))
 
 
@@ -398,3 +406,122 @@ def test_occupancy_samples():
         occupancy_samples([box], 0)
     only_uniform = occupancy_samples([], rng, num_uniform=100, num_surface=0)
     assert only_uniform[0].shape == (100, 3) and not only_uniform[1].any()
+
+
+# ----------------------------------------------------------------------------- a real camera
+
+
+def _pose7(T):
+    from sbi_grasp.geometry import matrix_to_quat
+
+    return np.concatenate([T[:3, 3], matrix_to_quat(T[:3, :3])])
+
+
+def test_cloud_from_depth_is_the_package_perception(box_scene):
+    intr, T, depth, _, _ = box_scene
+    K = intr.K
+    expected = point_cloud(depth, K, T, np.random.default_rng(3))
+    fx_fy_cx_cy = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+    for intrinsics, pose in ((fx_fy_cx_cy, _pose7(T)), (K, T), (intr, T)):
+        cloud = cloud_from_depth(depth, intrinsics, pose, rng=np.random.default_rng(3))
+        np.testing.assert_allclose(cloud, expected, atol=1e-6)
+    # NaN marks a missing reading as 0 does.
+    holes = np.where(depth > 0, depth, np.nan)
+    np.testing.assert_allclose(cloud_from_depth(holes, K, T, seed=3), expected, atol=1e-6)
+
+
+def test_depth_files_round_trip(box_scene, tmp_path):
+    from sbi_grasp.demo import write_view
+
+    intr, T, depth, _, _ = box_scene
+    cloud = point_cloud(depth, intr.K, T, np.random.default_rng(0))
+    write_view(tmp_path, depth, intr.K, T, cloud)
+    np.testing.assert_array_equal(read_depth(tmp_path / "depth.npy"), depth.astype(np.float32))
+    png = read_depth(tmp_path / "depth.png")
+    assert np.abs(png - depth).max() <= 0.0005 + 1e-9  # millimetres, rounded
+    np.testing.assert_array_equal(png == 0, depth == 0)
+    intrinsics = [float(v) for v in (tmp_path / "intrinsics.txt").read_text().split(",")]
+    pose = [float(v) for v in (tmp_path / "camera_pose.txt").read_text().split(",")]
+    np.testing.assert_allclose(camera_pose_matrix(pose), T, atol=1e-7)
+    from_png = cloud_from_depth(png, intrinsics, pose, seed=0)
+    # Millimetre steps move points by at most ~1 mm along their rays.
+    assert np.abs(box_sdf(from_png.astype(float), BOX_POS, BOX_HALF, rot_z(BOX_YAW))).max() < 2e-3
+    np.testing.assert_array_equal(read_cloud(tmp_path / "cloud.npy"), cloud)
+
+
+def test_cloud_from_depth_refuses_bad_inputs(box_scene, table_world):
+    intr, T, depth, _, _ = box_scene
+    K = intr.K
+    with pytest.raises(ValueError, match=r"\(H, W\) image"):
+        cloud_from_depth(np.stack([depth] * 3, -1), K, T)
+    with pytest.raises(ValueError, match="millimetres"):
+        cloud_from_depth(depth * 1000, K, T)
+    with pytest.raises(ValueError, match="negative"):
+        cloud_from_depth(depth - 0.7, K, T)
+    with pytest.raises(EmptyCloudError, match="no reading"):
+        cloud_from_depth(np.zeros_like(depth), K, T)
+    with pytest.raises(ValueError, match=r"\(fx, fy, cx, cy\)"):
+        cloud_from_depth(depth, (540.0, 540.0, 320.0), T)
+    with pytest.raises(ValueError, match="focal lengths"):
+        cloud_from_depth(depth, (-540.0, 540.0, 320.0, 240.0), T)
+    with pytest.raises(ValueError, match="principal point"):
+        cloud_from_depth(depth, (540.0, 540.0, 900.0, 240.0), T)
+    with pytest.raises(ValueError, match="unit length"):
+        cloud_from_depth(depth, K, [*T[:3, 3], 0.0, 0.0, 0.0, 2.0])
+    with pytest.raises(ValueError, match=r"\(x, y, z, qx, qy, qz, qw\)"):
+        cloud_from_depth(depth, K, T[:3])
+    below = T.copy()
+    below[2, 3] = 0.01
+    with pytest.raises(ValueError, match="above the table top"):
+        cloud_from_depth(depth, K, below)
+    # An empty table: nothing above it.
+    T_table = look_at((0.5, -0.2, 0.5), (0.15, 0.15, 0.05))
+    table = render_depth(table_world, intr, T_table)
+    with pytest.raises(EmptyCloudError):
+        cloud_from_depth(table, K, T_table)
+    # A few pixels of an object are not enough to plan from.
+    few = np.where(np.arange(depth.size).reshape(depth.shape) % 97 == 0, depth, 0.0)
+    with pytest.raises(TooFewPointsError, match=f"at least {MIN_OBJECT_POINTS}"):
+        cloud_from_depth(few, K, T, correct_scale=False)
+
+
+def test_prepare_cloud():
+    rng = np.random.default_rng(0)
+    table = np.c_[rng.uniform(0, 0.3, (3000, 2)), np.full(3000, TABLE_TOP + 0.002)]
+    objects = rng.uniform([0.1, 0.1, 0.07], [0.2, 0.2, 0.12], (1500, 3))
+    outside = rng.uniform([0.4, 0.0, 0.1], [0.6, 0.3, 0.2], (100, 3))
+    cloud = prepare_cloud(np.concatenate([table, objects, outside]), np.random.default_rng(1))
+    assert cloud.shape == (2048, 3) and cloud.dtype == np.float32
+    # Exactly the object points survive (each at least once, nothing else).
+    assert {tuple(p) for p in cloud} == {tuple(p) for p in objects.astype(np.float32)}
+    exact = rng.uniform([0.1, 0.1, 0.07], [0.2, 0.2, 0.12], (2048, 3))
+    np.testing.assert_array_equal(prepare_cloud(exact, rng), exact.astype(np.float32))
+    with pytest.raises(EmptyCloudError, match="nothing above the table"):
+        prepare_cloud(table, rng)
+    with pytest.raises(EmptyCloudError, match="no points"):
+        prepare_cloud(np.zeros((0, 3)), rng)
+    with pytest.raises(TooFewPointsError, match=r"holds 100 distinct .* at least 256"):
+        prepare_cloud(np.concatenate([table, np.repeat(objects[:100], 30, axis=0)]), rng)
+    assert issubclass(EmptyCloudError, ValueError) and issubclass(TooFewPointsError, ValueError)
+
+
+def test_cloud_files_are_checked(tmp_path):
+    np.save(tmp_path / "ok.npy", np.ones((5, 3)))
+    assert read_cloud(tmp_path / "ok.npy").shape == (5, 3)
+    (tmp_path / "text.npy").write_text("0.1 0.2 0.3\n")
+    with pytest.raises(ValueError, match=r"text\.npy is not a \.npy array"):
+        read_cloud(tmp_path / "text.npy")
+    np.savez(tmp_path / "many.npz", a=np.ones((5, 3)))
+    with pytest.raises(ValueError, match=r"\.npz archive"):
+        read_cloud(tmp_path / "many.npz")
+    np.save(tmp_path / "objects.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(ValueError, match="Python objects"):
+        read_cloud(tmp_path / "objects.npy")
+    np.save(tmp_path / "flat.npy", np.ones((5, 2)))
+    with pytest.raises(ValueError, match=r"shape \(5, 2\); a point cloud is \(N, 3\)"):
+        read_cloud(tmp_path / "flat.npy")
+    from PIL import Image
+
+    Image.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / "grey.png")
+    with pytest.raises(ValueError, match="16-bit"):
+        read_depth(tmp_path / "grey.png")

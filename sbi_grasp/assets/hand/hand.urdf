@@ -1,14 +1,11 @@
 <?xml version="1.0" ?>
 <!--
-  Free-floating parallel-jaw hand built from box primitives, laid out like VGN's Panda hand:
-  link frame at the flange, approach axis +z, fingers opening along +/-y.
-  - palm: 0.062 x 0.200 x 0.066 m (z in [0, 0.066]) plus a 0.040 x 0.120 x 0.026 m back plate
-    (z in [-0.026, 0]); the VGN collision hull spans 0.063 x 0.204 x 0.092 m.
-  - fingers: 0.021 (x) x 0.020 (y) x 0.0538 (z) m boxes on prismatic joints at z = 0.0584,
-    travel 0..0.04 m each, so the opening is 0..0.08 m and the tips are at z = 0.1122; the part
-    below the palm is 0.046 m long (finger depth 0.05 m as in VGN).
-  - the base inertial frame sits at z = 0.04 like VGN's, so a pose given for the link frame must be
-    converted to the centre-of-mass frame that pybullet places.
+  The Panda hand of VGN's benchmark as box primitives, written by fit_boxes.py (next to this
+  file) with tolerance 0.002 m: horizontal layers of the convex hulls of pybullet_data's
+  franka_panda/meshes/collision/hand.obj and finger.obj, grown by pybullet's 1 mm collision
+  margin. Link frame at the flange, approach axis +z, fingers opening along +/-y; finger joints
+  at z = 0.0584, travel 0..0.04 m each. Masses, inertias, joint limits and
+  contact parameters are those of VGN's panda/hand.urdf; the base inertial frame sits at z = 0.04.
   The fingers mimic each other; pybullet ignores <mimic>, the simulator adds a gear constraint.
 -->
 <robot name="sbi_grasp_hand">
@@ -19,24 +16,222 @@
       <mass value="0.81"/>
       <inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/>
     </inertial>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.06091 -0.02543"/>
+      <geometry><box size="0.01105 0.05917 0.00300"/></geometry>
+    </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0 0 0.033"/>
-      <geometry><box size="0.062 0.200 0.066"/></geometry>
-      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
-    </visual>
-    <visual>
-      <origin rpy="0 0 0" xyz="0 0 -0.013"/>
-      <geometry><box size="0.040 0.120 0.026"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.06091 -0.02543"/>
+      <geometry><box size="0.01105 0.05917 0.00300"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0 0 0.033"/>
-      <geometry><box size="0.062 0.200 0.066"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.05561 -0.02293"/>
+      <geometry><box size="0.01640 0.07565 0.00200"/></geometry>
     </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.05561 -0.02293"/>
+      <geometry><box size="0.01640 0.07565 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0 0 -0.013"/>
-      <geometry><box size="0.040 0.120 0.026"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.05031 -0.02093"/>
+      <geometry><box size="0.02174 0.09214 0.00200"/></geometry>
     </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.05031 -0.02093"/>
+      <geometry><box size="0.02174 0.09214 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.04500 -0.01893"/>
+      <geometry><box size="0.02709 0.10862 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.04500 -0.01893"/>
+      <geometry><box size="0.02709 0.10862 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.03913 -0.01694"/>
+      <geometry><box size="0.03243 0.12396 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.03913 -0.01694"/>
+      <geometry><box size="0.03243 0.12396 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.03290 -0.01494"/>
+      <geometry><box size="0.03778 0.13858 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.03290 -0.01494"/>
+      <geometry><box size="0.03778 0.13858 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.02667 -0.01294"/>
+      <geometry><box size="0.04312 0.15320 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.02667 -0.01294"/>
+      <geometry><box size="0.04312 0.15320 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.02043 -0.01094"/>
+      <geometry><box size="0.04847 0.16782 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.02043 -0.01094"/>
+      <geometry><box size="0.04847 0.16782 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.01387 -0.00895"/>
+      <geometry><box size="0.05381 0.18178 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00003 -0.01387 -0.00895"/>
+      <geometry><box size="0.05381 0.18178 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01040 -0.00695"/>
+      <geometry><box size="0.05843 0.18879 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01040 -0.00695"/>
+      <geometry><box size="0.05843 0.18879 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00000 -0.00842 -0.00483"/>
+      <geometry><box size="0.06057 0.19283 0.00225"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00000 -0.00842 -0.00483"/>
+      <geometry><box size="0.06057 0.19283 0.00225"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00000 -0.00716 -0.00233"/>
+      <geometry><box size="0.06319 0.19544 0.00275"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00000 -0.00716 -0.00233"/>
+      <geometry><box size="0.06319 0.19544 0.00275"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00603 0.00067"/>
+      <geometry><box size="0.06522 0.19782 0.00325"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00603 0.00067"/>
+      <geometry><box size="0.06522 0.19782 0.00325"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.00495 0.00441"/>
+      <geometry><box size="0.06524 0.20007 0.00424"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.00495 0.00441"/>
+      <geometry><box size="0.06524 0.20007 0.00424"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00397 0.01053"/>
+      <geometry><box size="0.06500 0.20193 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00397 0.01053"/>
+      <geometry><box size="0.06500 0.20193 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00289 0.01852"/>
+      <geometry><box size="0.06098 0.20296 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00289 0.01852"/>
+      <geometry><box size="0.06098 0.20296 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00200 0.02651"/>
+      <geometry><box size="0.05696 0.20364 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00200 0.02651"/>
+      <geometry><box size="0.05696 0.20364 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00134 0.03450"/>
+      <geometry><box size="0.05294 0.20384 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00134 0.03450"/>
+      <geometry><box size="0.05294 0.20384 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00071 0.04249"/>
+      <geometry><box size="0.04891 0.20400 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00071 0.04249"/>
+      <geometry><box size="0.04891 0.20400 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00038 0.05048"/>
+      <geometry><box size="0.04489 0.20353 0.00799"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00038 0.05048"/>
+      <geometry><box size="0.04489 0.20353 0.00799"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00008 0.05760"/>
+      <geometry><box size="0.04087 0.20301 0.00624"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 -0.00008 0.05760"/>
+      <geometry><box size="0.04087 0.20301 0.00624"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00000 0.00000 0.06209"/>
+      <geometry><box size="0.03772 0.19918 0.00275"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00000 0.00000 0.06209"/>
+      <geometry><box size="0.03772 0.19918 0.00275"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00003 -0.00008 0.06459"/>
+      <geometry><box size="0.03628 0.19415 0.00225"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00003 -0.00008 0.06459"/>
+      <geometry><box size="0.03628 0.19415 0.00225"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00013 -0.00006 0.06634"/>
+      <geometry><box size="0.02870 0.18838 0.00125"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00013 -0.00006 0.06634"/>
+      <geometry><box size="0.02870 0.18838 0.00125"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
   </link>
 
   <joint name="finger_joint_left" type="prismatic">
@@ -56,19 +251,82 @@
       <lateral_friction value="1.0"/>
     </contact>
     <inertial>
-      <origin rpy="0 0 0" xyz="0 0.01 0.027"/>
+      <origin rpy="0 0 0" xyz="0 0.01 0.02"/>
       <mass value="0.1"/>
       <inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/>
     </inertial>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00002 0.01439 0.00063"/>
+      <geometry><box size="0.02286 0.02600 0.00300"/></geometry>
+    </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0 0.01 0.0269"/>
-      <geometry><box size="0.021 0.020 0.0538"/></geometry>
-      <material name="dark"><color rgba="0.3 0.3 0.3 1"/></material>
+      <origin rpy="0 0 0" xyz="0.00002 0.01439 0.00063"/>
+      <geometry><box size="0.02286 0.02600 0.00300"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0 0.01 0.0269"/>
-      <geometry><box size="0.021 0.020 0.0538"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01212"/>
+      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
     </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01212"/>
+      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 0.01240 0.02537"/>
+      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00002 0.01240 0.02537"/>
+      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00003 0.01115 0.03186"/>
+      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00003 0.01115 0.03186"/>
+      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00005 0.01007 0.03836"/>
+      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00005 0.01007 0.03836"/>
+      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00006 0.00902 0.04485"/>
+      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00006 0.00902 0.04485"/>
+      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00008 0.00799 0.05048"/>
+      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00008 0.00799 0.05048"/>
+      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05385"/>
+      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05385"/>
+      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
   </link>
 
   <joint name="finger_joint_right" type="prismatic">
@@ -89,19 +347,82 @@
       <lateral_friction value="1.0"/>
     </contact>
     <inertial>
-      <origin rpy="0 0 0" xyz="0 -0.01 0.027"/>
+      <origin rpy="0 0 0" xyz="0 -0.01 0.02"/>
       <mass value="0.1"/>
       <inertia ixx="0.1" ixy="0" ixz="0" iyy="0.1" iyz="0" izz="0.1"/>
     </inertial>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.01439 0.00063"/>
+      <geometry><box size="0.02286 0.02600 0.00300"/></geometry>
+    </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0 -0.01 0.0269"/>
-      <geometry><box size="0.021 0.020 0.0538"/></geometry>
-      <material name="dark"><color rgba="0.3 0.3 0.3 1"/></material>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.01439 0.00063"/>
+      <geometry><box size="0.02286 0.02600 0.00300"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0 -0.01 0.0269"/>
-      <geometry><box size="0.021 0.020 0.0538"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01212"/>
+      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
     </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01212"/>
+      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00002 -0.01240 0.02537"/>
+      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00002 -0.01240 0.02537"/>
+      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00003 -0.01115 0.03186"/>
+      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00003 -0.01115 0.03186"/>
+      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00005 -0.01007 0.03836"/>
+      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00005 -0.01007 0.03836"/>
+      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00006 -0.00902 0.04485"/>
+      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00006 -0.00902 0.04485"/>
+      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00008 -0.00799 0.05048"/>
+      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00008 -0.00799 0.05048"/>
+      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05385"/>
+      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05385"/>
+      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
   </link>
 
 </robot>

@@ -19,6 +19,7 @@ from sbi_grasp.data.generate import (
     simulate,
 )
 from sbi_grasp.data.shards import shard_path
+from sbi_grasp.perception import EmptyCloudError
 
 CFG = SimulationConfig(scenes=4, grasps_per_scene=24, seed=3, scenes_per_shard=2,
                        occupancy_uniform=256, occupancy_surface=256, n_objects=3)
@@ -83,6 +84,9 @@ def test_killed_run_resumes_to_the_same_data(reference, tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert shard_path(tmp_path, 0).exists()
+    # The job died of the kill, with its last shard still to write: the rerun has work to do.
+    assert proc.returncode == -signal.SIGKILL
+    assert not shard_path(tmp_path, 1).exists()
     subprocess.run(cmd + occ, env=env, check=True, stdout=subprocess.DEVNULL,
                    stderr=subprocess.DEVNULL)
     assert not list(tmp_path.glob("*.tmp"))
@@ -114,3 +118,70 @@ def test_corrupted_shard_is_regenerated(reference, tmp_path):
 def test_bad_configuration(bad):
     with pytest.raises(ValueError):
         SimulationConfig(**bad)
+
+
+TINY = dict(scenes=1, grasps_per_scene=2, occupancy_uniform=8, occupancy_surface=8)
+
+
+def test_bad_object_folders_leave_no_manifest(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "thing.urdf").write_text(
+        '<robot name="thing"><link name="l"><collision><geometry>'
+        '<mesh filename="thing.obj"/></geometry></collision></link></robot>')
+    (broken / "thing.obj").write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")
+    for folder, match in ((empty, "empty object set"), (tmp_path / "missing", "not found"),
+                          (broken, r"thing\.obj")):
+        out = tmp_path / f"out-{folder.name}"
+        with pytest.raises((ValueError, FileNotFoundError), match=match):
+            simulate(SimulationConfig(objects=str(folder), **TINY), out, progress=False)
+        assert not (out / "dataset.json").exists(), folder.name
+
+
+class _FailingExecutor:
+    """Runs nothing: its first shard fails (a cluster that drops out, a crashing worker)."""
+
+    def run_shards(self, config, proposal, shards, root):
+        raise RuntimeError("worker lost")
+        yield
+
+
+def test_a_run_that_made_nothing_leaves_no_manifest(tmp_path):
+    with pytest.raises(RuntimeError, match="worker lost"):
+        simulate(SimulationConfig(**TINY), tmp_path, executor=_FailingExecutor(), progress=False)
+    assert not (tmp_path / "dataset.json").exists()
+    # A manifest a killed run left before its first shard gives way to other settings.
+    other = SimulationConfig(**{**TINY, "grasps_per_scene": 3})
+    (tmp_path / "dataset.json").write_text(json.dumps({"config": other.to_dict(),
+                                                       "proposal": "uniform"}))
+    simulate(SimulationConfig(**TINY), tmp_path, progress=False)
+    assert json.loads((tmp_path / "dataset.json").read_text())["config"]["grasps_per_scene"] == 2
+    assert load_dataset(tmp_path)["grasps"].shape == (1, 2, 7)
+
+
+def test_an_empty_view_redraws_the_scene_and_other_errors_propagate(monkeypatch):
+    sim = SceneSimulator(SimulationConfig(**TINY))
+    real = SceneSimulator.observe
+    calls = []
+
+    def empty_first(self, rng):
+        calls.append(rng)
+        if len(calls) == 1:
+            raise EmptyCloudError("nothing in view")
+        return real(self, rng)
+
+    try:
+        monkeypatch.setattr(SceneSimulator, "observe", empty_first)
+        record = sim.simulate_scene(0)
+        assert len(calls) == 2 and record["points"].shape == (2048, 3)
+
+        def broken(self, rng):
+            raise ValueError("no points: a bug whose message happens to read like an outcome")
+
+        monkeypatch.setattr(SceneSimulator, "observe", broken)
+        with pytest.raises(ValueError, match="a bug"):
+            sim.simulate_scene(0)
+    finally:
+        sim.close()

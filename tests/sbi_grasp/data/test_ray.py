@@ -25,3 +25,19 @@ def test_ray_equals_serial(tmp_path):
     for k in a:
         if k != "reasons":
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_no_cluster_fails_fast_and_leaves_no_manifest(tmp_path):
+    import socket
+    import time
+
+    from sbi_grasp.data.executors import RayExecutor
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    t0 = time.perf_counter()
+    with pytest.raises(ConnectionError, match="no Ray cluster answers"):
+        simulate(CFG, tmp_path, executor=RayExecutor(f"127.0.0.1:{port}"), progress=False)
+    assert time.perf_counter() - t0 < 30  # Ray alone retries for minutes
+    assert not (tmp_path / "dataset.json").exists()

@@ -1,11 +1,20 @@
-"""Checkpoints: bit-exact round trips, plain contents, refusal of mismatched configurations."""
+"""Checkpoints: bit-exact round trips, plain contents, checksums, refusal of mismatches."""
 
 import os
+from pathlib import Path
 
 import pytest
 import torch
 
-from sbi_grasp.nets.checkpoint import FORMAT, load_checkpoint, save_checkpoint
+from sbi_grasp.nets.checkpoint import (
+    FORMAT,
+    LEGACY_FORMAT,
+    CheckpointError,
+    load_checkpoint,
+    payload_digest,
+    save_checkpoint,
+    upgrade_checkpoint,
+)
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
 from sbi_grasp.nets.ratio import RatioConfig, RatioEnsemble, RatioEnsembleConfig, RatioEstimator
 
@@ -121,3 +130,68 @@ def test_extra_must_be_plain(tmp_path):
     est = RatioEstimator(CFG, seed=0)
     with pytest.raises(TypeError, match=r"extra\['when'\] is a object"):
         save_checkpoint(tmp_path / "x.pt", est, est.config, extra={"when": object()})
+
+
+def test_flipped_bytes_are_refused_naming_the_file(tmp_path):
+    est = _perturbed(RatioEstimator(CFG, seed=0), 4)
+    path = save_checkpoint(tmp_path / "est.pt", est, est.config)
+    payload = torch.load(path, weights_only=True)
+    assert payload["sha256"] == payload_digest(payload)
+    # Flip 16 bytes inside the largest tensor's stored data (found by its bytes in the file).
+    name = max(payload["state_dict"], key=lambda k: payload["state_dict"][k].numel())
+    weight = payload["state_dict"][name].contiguous()
+    raw = weight.view(-1).view(torch.uint8).numpy().tobytes()
+    data = bytearray(path.read_bytes())
+    at = bytes(data).index(raw)
+    for i in range(16):
+        data[at + 7 * i] ^= 0xFF
+    bad = tmp_path / "flipped.pt"
+    bad.write_bytes(bytes(data))
+    assert not torch.equal(torch.load(bad, weights_only=True)["state_dict"][name],
+                           weight)  # torch alone loads the damaged tensor without complaint
+    with pytest.raises(CheckpointError, match=r"flipped\.pt is corrupted"):
+        load_checkpoint(bad)
+
+
+def test_truncated_file_and_other_files_name_the_path(tmp_path):
+    est = RatioEstimator(CFG, seed=0)
+    path = save_checkpoint(tmp_path / "est.pt", est, est.config)
+    short = tmp_path / "short.pt"
+    short.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(CheckpointError, match=r"cannot read checkpoint .*short\.pt"):
+        load_checkpoint(short)
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"notes\.pt"):
+        load_checkpoint(text)
+    tensor = tmp_path / "tensor.pt"
+    torch.save(torch.zeros(3), tensor)
+    with pytest.raises(CheckpointError, match=r"tensor\.pt is not an sbi_grasp checkpoint"):
+        load_checkpoint(tensor)
+    with pytest.raises(CheckpointError, match=r"est\.pt holds a RatioEstimator"):
+        load_checkpoint(path, kind="ConvOccupancyNet")
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_legacy_format_loads_and_upgrades_bit_exactly(tmp_path):
+    est = _perturbed(RatioEstimator(CFG, seed=0), 5)
+    path = save_checkpoint(tmp_path / "est.pt", est, est.config, extra={"round": 0})
+    payload = torch.load(path, weights_only=True)
+    legacy = {k: v for k, v in payload.items() if k != "sha256"} | {"format": LEGACY_FORMAT}
+    torch.save(legacy, path)
+    _assert_same_state(load_checkpoint(path)[0], est)
+    upgrade_checkpoint(path)
+    again = torch.load(path, weights_only=True)
+    assert again["format"] == FORMAT and again["versions"] == payload["versions"]
+    _assert_same_state(load_checkpoint(path)[0], est)
+
+
+def test_every_shipped_checkpoint_is_verified():
+    root = Path(__file__).resolve().parents[3] / "sbi_grasp" / "assets" / "models"
+    files = sorted(root.glob("*/*.pt"))
+    assert len(files) == 7
+    for f in files:
+        payload = torch.load(f, weights_only=True)
+        assert payload["format"] == FORMAT, f
+        assert payload["sha256"] == payload_digest(payload), f

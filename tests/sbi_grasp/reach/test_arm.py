@@ -3,25 +3,21 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
 
 from sbi_grasp.geometry import TABLE_HEIGHT, TOP_DOWN, pose_matrix, yaw_to_quat
-from sbi_grasp.reach.arm import ArmWorld, kuka_iiwa, panda_arm, voxel_downsample
+from sbi_grasp.perception import voxel_downsample
+from sbi_grasp.reach.arm import ArmWorld, kuka_iiwa, panda_arm
 from sbi_grasp.reach.ik import solve_ik
-from sbi_grasp.sim.gripper import _shipped_hand_urdf, panda_hand
-
-
-@pytest.fixture(scope="module")
-def panda():
-    with ArmWorld(panda_arm()) as aw:
-        yield aw
+from sbi_grasp.sim.hand import panda_hand, shipped_hand_urdf
 
 
 def test_panda_tcp_matches_the_simulated_hand():
     # The arm must put its hand link where the free-floating hand's link was.
-    hand = panda_hand(path=_shipped_hand_urdf())
+    hand = panda_hand(path=shipped_hand_urdf())
     np.testing.assert_allclose(panda_arm().T_ee_tcp, hand.T_link_tcp, atol=1e-12)
 
 
@@ -124,3 +120,23 @@ def test_cloud_collides_with_arm_links_and_corridor_only_excuses_the_hand(panda)
     finally:
         panda.set_points(None)
         panda.set_corridor(None)
+
+
+def test_arms_read_the_hand_from_the_one_hand_spec(monkeypatch, tmp_path):
+    # The hand corridor and the carried hand come from the simulated hand's spec, so a
+    # different hand changes both arms without another edit.
+    hand = panda_hand()
+    np.testing.assert_allclose(panda_arm().hand_box, hand.bounding_box(), atol=1e-12)
+    np.testing.assert_allclose(kuka_iiwa().hand_box, hand.bounding_box(), atol=1e-12)
+    assert kuka_iiwa().hand_urdf == hand.urdf
+    np.testing.assert_allclose(kuka_iiwa().T_ee_tcp,
+                               pose_matrix((0.0, 0.0, 0.045), (0, 0, 0, 1)) @ hand.T_link_tcp)
+    fat = tmp_path / "fat.urdf"
+    text = hand.urdf.read_text()
+    # widen every primitive by 1 cm on either side along x
+    fat.write_text(re.sub(r'box size="([0-9.]+) ',
+                          lambda m: f'box size="{float(m.group(1)) + 0.02:.5f} ', text))
+    monkeypatch.setenv("SBI_GRASP_HAND", str(fat))
+    wide = panda_arm().hand_box
+    assert wide[1][0] == pytest.approx(hand.bounding_box()[1, 0] + 0.01, abs=1e-6)
+    assert kuka_iiwa().hand_urdf == fat

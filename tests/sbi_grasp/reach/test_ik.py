@@ -15,14 +15,8 @@ from sbi_grasp.geometry import (
     quat_from_axis_angle,
     quat_multiply,
 )
-from sbi_grasp.reach.arm import ArmWorld, panda_arm
+from sbi_grasp.reach.arm import ArmWorld
 from sbi_grasp.reach.ik import flip_grasp, solve_ik
-
-
-@pytest.fixture(scope="module")
-def panda():
-    with ArmWorld(panda_arm()) as aw:
-        yield aw
 
 
 def _fk_tcp(aw: ArmWorld, q: np.ndarray) -> np.ndarray:

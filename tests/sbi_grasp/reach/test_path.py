@@ -6,17 +6,11 @@ import numpy as np
 import pytest
 
 from sbi_grasp.geometry import TOP_DOWN, pose_matrix
-from sbi_grasp.reach.arm import ArmWorld, panda_arm
+from sbi_grasp.reach.arm import ArmWorld
 from sbi_grasp.reach.ik import solve_ik
 from sbi_grasp.reach.path import approach_path, edge_free, interpolate, plan_path
 
 GOAL = np.array([0.28, 0.30, 0.12, *TOP_DOWN])  # off to the side: joint 1 turns
-
-
-@pytest.fixture(scope="module")
-def panda():
-    with ArmWorld(panda_arm()) as aw:
-        yield aw
 
 
 @pytest.fixture()

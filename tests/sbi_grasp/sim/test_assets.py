@@ -41,13 +41,14 @@ def rotated_box_bounds(local_bounds: np.ndarray, T: np.ndarray) -> np.ndarray:
 
 
 def _write_object(folder: Path, name: str, mesh: trimesh.Trimesh, *, mesh_scale: str = "1 1 1",
-                  collision_origin: str = "", inertial_origin: str = "") -> Path:
+                  collision_origin: str = "", inertial_origin: str = "",
+                  mass: float = 0.1) -> Path:
     mesh.export(folder / f"{name}_collision.obj")
     urdf = folder / f"{name}.urdf"
     urdf.write_text(f"""<?xml version="1.0"?>
 <robot name="{name}">
   <link name="base_link">
-    <inertial>{inertial_origin}<mass value="0.1"/>
+    <inertial>{inertial_origin}<mass value="{mass}"/>
       <inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
     <collision>{collision_origin}
       <geometry><mesh filename="{name}_collision.obj" scale="{mesh_scale}"/></geometry>
@@ -212,3 +213,19 @@ def test_vgn_packed_sets():
             pad_low, pad_high = box[0] - aabb[0], aabb[1] - box[1]
             assert np.allclose(pad_low, pad_high, atol=2e-4)
             assert np.all(pad_low > -1e-6) and np.all(pad_low < AABB_TOL)
+
+
+def test_a_mass_far_outside_the_set_is_named_in_a_warning(tmp_path, recwarn):
+    box = trimesh.creation.box(extents=[0.04] * 3)
+    for k, mass in enumerate([0.05, 0.1, 0.2, 0.4]):
+        _write_object(tmp_path, f"ok{k}", box, mass=mass)
+    folder = UrdfFolder(tmp_path)
+    assert not [w for w in recwarn if "mass" in str(w.message)]
+    assert sorted(o.mass for o in folder.objects) == [0.05, 0.1, 0.2, 0.4]
+    _write_object(tmp_path, "anvil", box, mass=500.0)  # kilograms typed as grams' worth
+    with pytest.warns(UserWarning, match=r"anvil\.urdf has mass 500 kg, far outside"):
+        UrdfFolder(tmp_path)
+    (tmp_path / "anvil.urdf").unlink()
+    _write_object(tmp_path, "static", box, mass=0.0)
+    with pytest.warns(UserWarning, match=r"static\.urdf has mass 0.0.*static"):
+        UrdfFolder(tmp_path)

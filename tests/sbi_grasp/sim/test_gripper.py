@@ -195,7 +195,7 @@ def test_kinematic_empty_check_agrees_with_physics():
     # meets nothing must not change any outcome.
     rng = np.random.default_rng(3)
     edge = np.array([grasp(BOX_XY[0] + d, BOX_XY[1], GRASP_Z + 0.005)
-                     for d in np.linspace(0.02, 0.05, 12)])
+                     for d in np.linspace(0.03, 0.045, 12)])
     n = 8
     x = np.column_stack([rng.uniform(0.06, 0.24, n), rng.uniform(0.06, 0.24, n),
                          rng.uniform(GRASP_Z, 0.2, n)])

@@ -1,4 +1,4 @@
-"""Packed scenes: seeding, physical plausibility, exact rebuilds from the latent, bad input."""
+"""Packed and pile scenes: seeding, plausibility, exact rebuilds from the latent, bad input."""
 
 from __future__ import annotations
 
@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import trimesh
 
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, pose_matrix, quat_to_matrix
-from sbi_grasp.sim.assets import PybulletRandomObjects, object_set
-from sbi_grasp.sim.scene import Scene, SceneLatent, build_scene
+from sbi_grasp.sim.assets import PybulletRandomObjects, UrdfFolder, object_set
+from sbi_grasp.sim.scene import PILE_BOX_INNER_WIDTH, Scene, SceneLatent, build_scene
 from sbi_grasp.sim.world import World
 
 VGN_PACKED = Path("/work/shared/assets/vgn/packed")
@@ -211,3 +212,89 @@ def test_vgn_packed_scenes(world, split):
     # VGN's objects stand on flat bases: 96 % of them end within 30 degrees of upright over 20
     # scenes; a tall one occasionally topples. 70 % is three standard deviations below for ~11.
     assert np.mean(np.asarray(tilts) < 30.0) > 0.7
+
+
+def test_pile_scenes_drop_objects_into_a_box_that_is_then_removed(world, objects):
+    tilts, spreads = [], []
+    for seed in range(3):
+        scene = build_scene(world, objects, np.random.default_rng(seed), n_objects=5,
+                            scenario="pile")
+        assert scene.latent.scenario == "pile"
+        # the four walls are gone: only the table and the objects remain
+        assert world.p.getNumBodies() == 1 + len(scene.object_ids)
+        assert scene.latent.n_objects >= 3
+        tilts += _check_plausible(scene)
+        before = scene.object_poses()
+        world.step(240)
+        assert np.abs(scene.object_poses()[:, :3] - before[:, :3]).max() < 0.002
+        # dropped into the middle third, the heap stays near the table centre
+        T_table_ws = np.linalg.inv(scene.latent.T_ws_table)
+        uv = before[:, :3] @ T_table_ws[:3, :3].T + T_table_ws[:3, 3]
+        spreads.append(np.abs(uv[:, :2]).max())
+        rebuilt = Scene.from_latent(world, SceneLatent.from_dict(scene.latent.to_dict()))
+        assert rebuilt.latent.scenario == "pile"
+        assert np.allclose(rebuilt.object_poses(), before, atol=1e-9)
+    # random drop orientations: unlike packed scenes, most objects do not stand upright (in 15
+    # objects about 80 % end more than 10 degrees from upright; half leaves a wide margin)
+    assert np.mean(np.asarray(tilts) > 10.0) > 0.5
+    assert max(spreads) < PILE_BOX_INNER_WIDTH / 2
+
+
+def test_pile_and_packed_share_the_prior_draws_and_scale_like_vgn(world, tmp_path):
+    box = trimesh.creation.box(extents=[0.05, 0.04, 0.03])
+    box.export(tmp_path / "block_collision.obj")
+    (tmp_path / "block.urdf").write_text(_URDF.format(name="block"))
+    folder = UrdfFolder(tmp_path)  # VGN's packed scale U(0.7, 0.9) by default
+    for seed in range(3):
+        packed = build_scene(world, folder, np.random.default_rng(seed), n_objects=3).latent
+        pile = build_scene(world, folder, np.random.default_rng(seed), n_objects=3,
+                           scenario="pile").latent
+        assert pile.table_pose == packed.table_pose
+        assert pile.lateral_friction == packed.lateral_friction
+        assert pile.noise_seed == packed.noise_seed
+        assert all(0.7 <= s <= 0.9 for s in packed.scales)
+        assert all(0.8 <= s <= 1.0 for s in pile.scales)  # VGN's pile scale
+
+
+_URDF = """<?xml version="1.0"?>
+<robot name="{name}"><link name="base_link">
+  <inertial><mass value="0.1"/>
+    <inertia ixx="1e-4" ixy="0" ixz="0" iyy="1e-4" iyz="0" izz="1e-4"/></inertial>
+  <collision><geometry><mesh filename="{name}_collision.obj"/></geometry></collision>
+</link></robot>
+"""
+
+
+def test_pile_bad_input(world, objects, tmp_path):
+    rng = np.random.default_rng(0)
+    with pytest.raises(ValueError, match="unknown scenario 'heap'.*packed, pile"):
+        build_scene(world, objects, rng, scenario="heap")
+    big = trimesh.creation.box(extents=[0.30, 0.05, 0.05])
+    big.export(tmp_path / "plank_collision.obj")
+    (tmp_path / "plank.urdf").write_text(_URDF.format(name="plank"))
+    with pytest.raises(ValueError, match="'plank'.*too large for the pile box"):
+        build_scene(world, UrdfFolder(tmp_path), rng, n_objects=2, scenario="pile")
+    # the packed scenario has no box: the same plank is placed
+    assert build_scene(world, UrdfFolder(tmp_path, scale=0.5), rng, n_objects=1).latent.n_objects
+
+
+def test_cli_scenario_is_recorded_and_checked(tmp_path):
+    from click.testing import CliRunner
+
+    from sbi_grasp.cli import main
+
+    out = tmp_path / "ds"
+    args = ["simulate", "--scenes", "1", "--grasps-per-scene", "2", "--n-objects", "2",
+            "--occupancy-uniform", "8", "--occupancy-surface", "8", "--out", str(out)]
+    result = CliRunner().invoke(main, [*args, "--scenario", "pile"])
+    assert result.exit_code == 0, result.output
+    manifest = json.loads((out / "dataset.json").read_text())
+    assert manifest["config"]["scenario"] == "pile"
+    from sbi_grasp.data.generate import load_dataset
+
+    latent = json.loads(str(load_dataset(out)["latent"][0]))
+    assert latent["scenario"] == "pile"
+    bad = CliRunner().invoke(main, [*args, "--scenario", "heap"])
+    assert bad.exit_code == 2 and "'heap' is not one of 'packed', 'pile'" in bad.output
+    bad = CliRunner().invoke(main, ["train", "--run-dir", str(tmp_path / "r"), "--scenario", "x"])
+    assert bad.exit_code == 2 and "'x' is not one of 'packed', 'pile'" in bad.output

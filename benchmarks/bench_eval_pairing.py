@@ -1,0 +1,74 @@
+"""What pairing buys: interval widths of planner differences, paired against unpaired.
+
+Reads the JSON of an ``sbi-grasp evaluate`` run and, for every variant against the reference
+(the first), prints the GSR and DR differences with the paired round-bootstrap interval (the
+same rounds resampled for both planners, as ``evaluate`` reports it) and with an unpaired one
+(the two planners' rounds resampled independently), their widths and the ratio of widths; then
+every variant's rounds, attempts, median planning time per attempt and outcomes.
+
+    python benchmarks/bench_eval_pairing.py runs/eval/vgn.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+
+
+def _counts(rounds):
+    return (np.array([r["successes"] for r in rounds], float),
+            np.array([r["n_attempts"] for r in rounds], float),
+            np.array([r["removed"] for r in rounds], float),
+            np.array([r["placed"] for r in rounds], float))
+
+
+def _unpaired(a, b, c, d, resamples=2000, seed=0):
+    rng = np.random.default_rng(seed)
+    n = len(a)
+    i, j = rng.integers(0, n, (resamples, n)), rng.integers(0, n, (resamples, n))
+    diff = a[i].sum(1) / np.maximum(b[i].sum(1), 1) - c[j].sum(1) / np.maximum(d[j].sum(1), 1)
+    return np.quantile(100 * diff, [0.025, 0.975])
+
+
+def main() -> None:
+    from sbi_grasp.evaluation.stats import paired_ratio_difference
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("summary", help="the JSON written by sbi-grasp evaluate --out")
+    args = parser.parse_args()
+    summary = json.loads(open(args.summary).read())
+    results = summary["results"]
+    ref = summary["reference"]
+
+    def rounds(key):
+        return {(s["seed"], r["round"]): r for s in results[key]["seeds"] for r in s["rounds"]}
+
+    ref_rounds = rounds(ref)
+    print(f"{'variant':<16} {'rate':<4} {'difference':>11} {'paired 95 %':>17} {'width':>6} "
+          f"{'unpaired 95 %':>17} {'width':>6} {'ratio':>6}")
+    for key in results:
+        if key == ref:
+            continue
+        mine = rounds(key)
+        common = sorted(set(mine) & set(ref_rounds))
+        a, b, ra, pa = _counts([mine[k] for k in common])
+        c, d, rc, pc = _counts([ref_rounds[k] for k in common])
+        for name, (x, y, u, v) in (("GSR", (a, b, c, d)), ("DR", (ra, pa, rc, pc))):
+            p = paired_ratio_difference(x, y, u, v).scaled(100)
+            lo, hi = _unpaired(x, y, u, v)
+            print(f"{key:<16} {name:<4} {p.estimate:+11.1f} [{p.low:+6.1f}, {p.high:+6.1f}] "
+                  f"{p.high - p.low:6.1f} [{lo:+6.1f}, {hi:+6.1f}] {hi - lo:6.1f} "
+                  f"{(p.high - p.low) / (hi - lo):6.2f}")
+    print()
+    print(f"{'variant':<16} {'rounds':>6} {'attempts':>8} {'plan s / attempt':>16}  outcomes")
+    for key, r in results.items():
+        times = [a["plan_seconds"] for s in r["seeds"] for x in s["rounds"]
+                 for a in x["attempts"]]
+        print(f"{key:<16} {r['rounds']:>6} {r.get('attempts', 0):>8} "
+              f"{np.median(times) if times else float('nan'):16.3f}  {r.get('outcomes')}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,77 @@
+"""``sbi-grasp evaluate`` as a user runs it: options, refusals, the JSON it writes, resuming."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from sbi_grasp.cli import evaluate, main
+
+
+@pytest.fixture(autouse=True)
+def _embedded_objects(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)  # the default --out lies under the working directory
+    monkeypatch.delenv("SBI_GRASP_OBJECTS", raising=False)
+    monkeypatch.delenv("SBI_GRASP_HAND", raising=False)
+
+
+def _run(args):
+    return CliRunner().invoke(main, ["evaluate", *args])
+
+
+def test_every_option_has_help():
+    missing = [p.name for p in evaluate.params if not getattr(p, "help", None)]
+    assert missing == []
+    text = _run(["--help"]).output
+    for option in ("--model-dir", "--model-dir-4dof", "--model-dir-topdown", "--rounds",
+                   "--seeds", "--first-seed", "--dynamics", "--allow-contact", "--scenario",
+                   "--oracle-candidates"):
+        assert option in text
+
+
+@pytest.mark.parametrize("option, value", [("--dynamics", "mujoco"), ("--scenario", "shelf")])
+def test_unknown_dynamics_or_scenario_is_a_clear_error(option, value):
+    res = _run(["--planner", "heuristic", option, value])
+    assert res.exit_code == 2
+    assert f"Invalid value for '{option}'" in res.output and value in res.output
+
+
+def test_model_folders_are_honoured_or_refused(tmp_path):
+    res = _run(["--planner", "heuristic", "--model-dir", str(tmp_path)])
+    assert res.exit_code == 2
+    assert "--model-dir" in res.output and "no requested planner" in res.output
+    empty = tmp_path / "not-a-model"
+    empty.mkdir()
+    res = _run(["--planner", "map6-topdown", "--model-dir-topdown", str(empty), "--rounds", "1",
+                "--n-objects", "1"])
+    assert res.exit_code != 0
+    assert str(empty) in res.output + str(res.exception)  # the given folder was read
+
+
+def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
+    out = tmp_path / "eval.json"
+    args = ["--planner", "heuristic", "--planner", "oracle", "--oracle-candidates", "8",
+            "--rounds", "1", "--seeds", "2", "--first-seed", "5", "--n-objects", "1",
+            "--dynamics", "prior", "--allow-contact", "--out", str(out)]
+    res = _run(args)
+    assert res.exit_code == 0, res.output
+    assert "dynamics prior, contact rule allow-contact" in res.output
+    summary = json.loads(out.read_text())
+    assert summary["seeds"] == [5, 6]
+    assert (summary["dynamics"], summary["contact_rule"]) == ("prior", "allow-contact")
+    h, o = summary["results"]["heuristic"], summary["results"]["oracle"]
+    for key in ("gsr", "dr"):
+        assert h[key]["low"] <= h[key]["estimate"] <= h[key]["high"]
+    assert o["paired"]["against"] == "heuristic" and "gsr_difference" in o["paired"]
+    for i in range(2):
+        ha = h["seeds"][i]["rounds"][0]["attempts"]
+        oa = o["seeds"][i]["rounds"][0]["attempts"]
+        assert ha and oa
+        assert len(ha[0]["camera_pose"]) == 7 and len(ha[0]["grasp"]) == 7
+        assert ha[0]["camera_pose"] == oa[0]["camera_pose"]  # the same first view
+        assert {"outcome", "reason", "lifted", "plan_seconds"} <= set(ha[0])
+    again = _run(args)
+    assert again.exit_code == 0 and json.loads(out.read_text()) == summary
+    changed = _run([a if a != "prior" else "vgn" for a in args])
+    assert changed.exit_code == 1
+    assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
