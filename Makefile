@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench models clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,6 +21,29 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
+
+# The three shipped models, rebuilt from scratch (hours on 2 cores; see BENCHMARKS.md). Each
+# `train` is resumable: rerun `make models` after a kill and it goes on from the last finished
+# step. Inputs: the VGN packed object set (named data set, $(VGN)/packed) and this repository.
+# The 6-DoF run's occupancy network is reused by the other two (the paper trains it once).
+VGN ?= ../shared/assets/vgn
+MODELS_RUNS ?= runs/models
+SHIPPED := sbi_grasp/assets/models
+EXPORT = $(BIN)/python -c 'import sys; from inference.models_store import export_run; \
+	export_run(sys.argv[1], sys.argv[2], {"trained_with": sys.argv[3]})'
+
+models: $(STAMP)
+	$(BIN)/sbi-grasp train --preset default --rounds 2 --model packed_6dof \
+		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/packed_6dof
+	$(EXPORT) $(MODELS_RUNS)/packed_6dof $(SHIPPED)/packed_6dof "make models"
+	$(BIN)/sbi-grasp train --preset default --rounds 1 --model packed_6dof_topdown \
+		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/packed_6dof_topdown \
+		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
+	$(EXPORT) $(MODELS_RUNS)/packed_6dof_topdown $(SHIPPED)/packed_6dof_topdown "make models"
+	$(BIN)/sbi-grasp train --preset default --rounds 1 --model topdown_4dof \
+		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/topdown_4dof \
+		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
+	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(SHIPPED)/topdown_4dof "make models"
 
 clean:
 	rm -rf $(VENV) out

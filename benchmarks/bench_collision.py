@@ -21,7 +21,13 @@ import numpy as np
 
 warnings.simplefilter("ignore")
 
-THRESHOLDS = (0.3, 0.5, 0.7, 0.9)
+#: Settings of the occupancy term compared: (threshold, inset in m, min_points).
+VARIANTS = ((0.5, 0.0, 2), (0.7, 0.0, 2), (0.9, 0.0, 2), (0.5, 0.005, 2), (0.7, 0.005, 2),
+            (0.9, 0.005, 2), (0.5, 0.005, 4), (0.5, 0.01, 2))
+
+
+def _label(threshold: float, inset: float, min_points: int) -> str:
+    return f"p >= {threshold}, inset {1000 * inset:.0f} mm, {min_points} points"
 
 
 class _Memo:
@@ -40,7 +46,14 @@ class _Memo:
 def main() -> None:
     from inference.models_store import load_trained
     from inference.planner import MapPlanner
-    from sbi_grasp.collision import cloud_collisions, hand_boxes, occupancy_collisions
+    from sbi_grasp.collision import (
+        OCCUPANCY_INSET,
+        OCCUPANCY_POINTS,
+        OCCUPANCY_THRESHOLD,
+        cloud_collisions,
+        hand_boxes,
+        occupancy_collisions,
+    )
     from sbi_grasp.geometry import random_quat
     from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.assets import object_set
@@ -56,6 +69,7 @@ def main() -> None:
     ap.add_argument("--model-dir", default=None, help="run or model folder of the network")
     args = ap.parse_args()
     import torch
+    from bench_grasps import wilson_text as _wilson
 
     torch.set_num_threads(1)
     objects = object_set(None, "test")
@@ -63,8 +77,10 @@ def main() -> None:
     network = MapPlanner(trained.occupancy, trained.ratios, trained.model)
     intr = CameraIntrinsics()
     boxes = hand_boxes()
-    checks = ["cloud"] + [f"occupancy >= {t}" for t in THRESHOLDS] + [
-        f"cloud + occupancy >= {t}" for t in THRESHOLDS]
+    default = (OCCUPANCY_THRESHOLD, OCCUPANCY_INSET, OCCUPANCY_POINTS)
+    variants = (default, *(v for v in VARIANTS if v != default))
+    checks = ["cloud"] + [f"occupancy ({_label(*v)})" for v in variants[:1]] + [
+        f"cloud + occupancy ({_label(*v)})" for v in variants]
     families = ("near-cloud", "map")
     table = {(f, c): np.zeros((2, len(REASONS)), dtype=int) for f in families for c in checks}
     times = {"cloud": [], "occupancy": []}
@@ -81,10 +97,13 @@ def main() -> None:
             for family, h in (("near-cloud", near), ("map", network.plan(P, rng))):
                 flags = {"cloud": cloud_collisions(P, h, boxes)}
                 query = _Memo(network.occupancy_probability)
-                for t in THRESHOLDS:
-                    occ = occupancy_collisions(query, P, h, boxes, threshold=t)
-                    flags[f"occupancy >= {t}"] = occ
-                    flags[f"cloud + occupancy >= {t}"] = occ | flags["cloud"]
+                for v in sorted(variants, key=lambda v: v[1]):  # one query per inset
+                    t, inset, n = v
+                    occ = occupancy_collisions(query, P, h, boxes, threshold=t, inset=inset,
+                                               min_points=n)
+                    if v == variants[0]:
+                        flags[f"occupancy ({_label(*v)})"] = occ
+                    flags[f"cloud + occupancy ({_label(*v)})"] = occ | flags["cloud"]
                 reasons = np.asarray(
                     sim.execute(h, scene.object_ids, **scene.grasp_dynamics()).reason)
                 for name, hits in flags.items():
@@ -116,20 +135,12 @@ def main() -> None:
             print(f"| {name} | {100 * caught:.1f} % ({_wilson(t[1, coll].sum(), n_coll)}) "
                   f"| {100 * lost:.1f} % ({_wilson(t[1, ok], n_ok)}) "
                   f"| {100 * t[1].sum() / max(1, t.sum()):.1f} % |")
-        cloud, both = table[family, "cloud"], table[family, "cloud + occupancy >= 0.5"]
-        print("outcomes of the grasps each check lets through (cloud / cloud + occupancy >= 0.5):")
+        cloud = table[family, "cloud"]
+        both = table[family, f"cloud + occupancy ({_label(*default)})"]
+        print(f"outcomes of the grasps each check lets through (cloud / cloud + occupancy "
+              f"({_label(*default)})):")
         for k, name in enumerate(REASONS):
             print(f"  {name:<20} {cloud[0, k]:>6} {both[0, k]:>6}")
-
-
-def _wilson(k: int, n: int, z: float = 1.96) -> str:
-    """95 % Wilson interval of k successes in n, in percent."""
-    if n == 0:
-        return "n/a"
-    p = k / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return f"{100 * (centre - half):.1f}–{100 * (centre + half):.1f}"
 
 
 if __name__ == "__main__":

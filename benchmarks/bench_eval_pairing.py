@@ -7,6 +7,10 @@ same rounds resampled for both planners, as ``evaluate`` reports it) and with an
 every variant's rounds, attempts, median planning time per attempt and outcomes.
 
     python benchmarks/bench_eval_pairing.py runs/eval/vgn.json
+    python benchmarks/bench_eval_pairing.py runs/eval/vgn.json --against runs/eval/prior.json
+
+``--against`` compares every variant with itself in a second run of the same seeds and rounds
+(e.g. other dynamics): the scenes and views are the same, so the rounds pair across the runs.
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("summary", help="the JSON written by sbi-grasp evaluate --out")
+    parser.add_argument("--against", default=None,
+                        help="a second summary of the same seeds and rounds to pair with")
     args = parser.parse_args()
     summary = json.loads(open(args.summary).read())
     results = summary["results"]
@@ -44,6 +50,25 @@ def main() -> None:
 
     def rounds(key):
         return {(s["seed"], r["round"]): r for s in results[key]["seeds"] for r in s["rounds"]}
+
+    if args.against is not None:
+        other = json.loads(open(args.against).read())["results"]
+        print(f"{'variant':<16} {'rate':<4} {'this − against':>15} {'paired 95 %':>17} "
+              f"{'rounds':>6}")
+        for key in results:
+            if key not in other:
+                continue
+            mine = rounds(key)
+            theirs = {(s["seed"], r["round"]): r for s in other[key]["seeds"]
+                      for r in s["rounds"]}
+            common = sorted(set(mine) & set(theirs))
+            a, b, ra, pa = _counts([mine[k] for k in common])
+            c, d, rc, pc = _counts([theirs[k] for k in common])
+            for name, (x, y, u, v) in (("GSR", (a, b, c, d)), ("DR", (ra, pa, rc, pc))):
+                p = paired_ratio_difference(x, y, u, v).scaled(100)
+                print(f"{key:<16} {name:<4} {p.estimate:+15.1f} [{p.low:+6.1f}, {p.high:+6.1f}] "
+                      f"{len(common):>6}")
+        print()
 
     ref_rounds = rounds(ref)
     print(f"{'variant':<16} {'rate':<4} {'difference':>11} {'paired 95 %':>17} {'width':>6} "

@@ -1,6 +1,6 @@
 """Grasp-execution speed: full trials against raw physics steps, and the uniform proposal's mix.
 
-Run: ``.venv/bin/python benchmarks/bench_grasps.py [--grasps 2000] [--seed 0]``.
+Run: ``.venv/bin/python benchmarks/bench_grasps.py [--grasps 2000] [--seed 0] [--outcomes N]``.
 
 Two measurements per hand (the shipped box hand, and VGN's Panda hand when
 ``/work/shared/assets/vgn/panda/hand.urdf`` exists):
@@ -10,6 +10,14 @@ Two measurements per hand (the shipped box hand, and VGN's Panda hand when
   ``stepSimulation`` calls (target: ratio <= 1.2).
 * uniform mix: x uniform in the workspace, q uniform on S³, on a settled scene of a few boxes
   and cylinders (target: >= 40 grasps/s on one core).
+
+``--outcomes`` instead compares what the hand does to grasp outcomes, paired: the same packed
+scenes (``build_scene``, 5 objects of ``$SBI_GRASP_OBJECTS``'s test split, else the embedded
+set; a Dex-noise view) and the same grasps — the 20 ranked candidates of the shipped 6-DoF MAP
+planner and the top-down heuristic's candidates — executed by each hand (``--hand NAME=URDF``,
+repeatable; the first is the reference of the paired differences). Reports each hand's success
+rate with a 95 % Wilson interval, the outcome mix, and, against the reference, the grasps whose
+outcome changed (success gained / lost) and the share of identical outcomes.
 """
 
 from __future__ import annotations
@@ -131,6 +139,76 @@ def bench_hand(name: str, hand_path: Path | None, n_uniform: int, seed: int,
     return lines
 
 
+def wilson_text(k: int, n: int, z: float = 1.96) -> str:
+    """95 % Wilson interval of k successes in n, in percent."""
+    if n == 0:
+        return "n/a"
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return f"{100 * (centre - half):.1f}–{100 * (centre + half):.1f} %"
+
+
+def outcomes(hands: list[tuple[str, Path | None]], scenes: int, seed: int) -> None:
+    """Paired outcomes of the same grasps on the same scenes with each hand (module notes)."""
+    from inference.models_store import load_trained
+    from inference.planner import MapPlanner
+    from sbi_grasp.heuristic import top_down_candidates
+    from sbi_grasp.perception import point_cloud
+    from sbi_grasp.sim.assets import object_set
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, render_depth, sample_viewpoint
+    from sbi_grasp.sim.gripper import REASONS
+    from sbi_grasp.sim.scene import Scene, build_scene
+
+    objects = object_set(None, "test")
+    t = load_trained(None, model="packed_6dof")
+    planner = MapPlanner(t.occupancy, t.ratios, t.model)
+    intr = CameraIntrinsics()
+    reasons = {name: [] for name, _ in hands}
+    families = []
+    with World() as world:
+        for i in range(scenes):
+            rng = np.random.default_rng([seed, i])
+            scene = build_scene(world, objects, rng, n_objects=5)
+            T = sample_viewpoint(rng)
+            P = point_cloud(DexNoise().apply(render_depth(world, intr, T), rng), intr.K, T, rng)
+            grasps = {"map": planner.plan(P, rng), "heuristic": top_down_candidates(P)}
+            for name, path in hands:
+                scene = Scene.from_latent(world, scene.latent)
+                sim = GraspSimulator(world, panda_hand(path))
+                for h in grasps.values():
+                    if len(h):
+                        reasons[name].append(np.asarray(sim.execute(
+                            h, scene.object_ids, **scene.grasp_dynamics()).reason))
+            families += [f for f, h in grasps.items() for _ in range(len(h))]
+            print(f"scene {i + 1}/{scenes}: {sum(len(h) for h in grasps.values())} grasps",
+                  flush=True)
+    families = np.asarray(families)
+    codes = {name: np.concatenate(r) for name, r in reasons.items()}
+    ref_name = hands[0][0]
+    ok = REASONS.index("success")
+    for family in ("map", "heuristic", "all"):
+        mask = families == family if family != "all" else np.ones(len(families), bool)
+        n = int(mask.sum())
+        print(f"\n{family} grasps: {n} on {scenes} scenes")
+        print("| hand | success | outcome mix | vs " + ref_name + ": gained / lost | same |")
+        print("| --- | --- | --- | --- | --- |")
+        ref = codes[ref_name][mask]
+        for name, _ in hands:
+            c = codes[name][mask]
+            k = int((c == ok).sum())
+            mix = ", ".join(f"{r} {int((c == j).sum())}" for j, r in enumerate(REASONS)
+                            if (c == j).any())
+            gained = int(((c == ok) & (ref != ok)).sum())
+            lost = int(((c != ok) & (ref == ok)).sum())
+            print(f"| {name} | {100 * k / n:.1f} % ({wilson_text(k, n)}) | {mix} "
+                  f"| {gained} / {lost} | {100 * (c == ref).mean():.1f} % |")
+        names = [name for name, _ in hands]
+        print("identical outcomes, every pair: " + "; ".join(
+            f"{a} / {b} {100 * (codes[a][mask] == codes[b][mask]).mean():.1f} %"
+            for i, a in enumerate(names) for b in names[i + 1:]))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--grasps", type=int, default=2000, help="uniform-proposal grasps")
@@ -138,7 +216,9 @@ def main() -> None:
     parser.add_argument("--vgn-objects", action="store_true",
                         help=f"scene of VGN packed/train meshes from {VGN_OBJECTS}")
     parser.add_argument("--hand", action="append", default=[], metavar="NAME=URDF",
-                        help="time this hand instead of the default ones (repeatable)")
+                        help="use this hand instead of the default ones (repeatable)")
+    parser.add_argument("--outcomes", type=int, default=0, metavar="SCENES",
+                        help="compare the hands' grasp outcomes on this many packed scenes")
     args = parser.parse_args()
     meshes = None
     if args.vgn_objects:
@@ -151,6 +231,9 @@ def main() -> None:
         hands.append(("VGN Panda hand", VGN_HAND))
     if args.hand:
         hands = [(spec.split("=", 1)[0], Path(spec.split("=", 1)[1])) for spec in args.hand]
+    if args.outcomes:
+        outcomes(hands, args.outcomes, args.seed)
+        return
     print("| hand | grasps | n | speed | cost | detail |")
     print("| --- | --- | --- | --- | --- | --- |")
     for name, path in hands:

@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from inference.nre import encode_scenes, train_ratio  # noqa: E402
 from inference.occupancy import train_occupancy  # noqa: E402
 from sbi_grasp.geometry import TABLE_HEIGHT, quat_to_matrix, random_quat  # noqa: E402
+from sbi_grasp.geometry import random_grasps as uniform_grasps  # noqa: E402
 from sbi_grasp.nets.checkpoint import save_checkpoint  # noqa: E402
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig  # noqa: E402
 from sbi_grasp.nets.ratio import (  # noqa: E402
@@ -59,13 +60,7 @@ def median_time(fn, repeats: int, warmup: int = 1) -> float:
 
 
 def random_grasps(n: int, rng: np.random.Generator, dof: int = 6) -> torch.Tensor:
-    x = rng.uniform(0.02, 0.28, (n, 3))
-    if dof == 6:
-        o = random_quat(n, rng)
-    else:
-        th = rng.uniform(0, 2 * math.pi, n)
-        o = np.stack([np.cos(th), np.sin(th)], 1)
-    return torch.tensor(np.concatenate([x, o], -1), dtype=torch.float32)
+    return torch.tensor(uniform_grasps(n, rng, dof, 0.02, 0.28), dtype=torch.float32)
 
 
 def box_scenes(n_scenes: int, n_points: int, rng: np.random.Generator):

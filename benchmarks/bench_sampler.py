@@ -17,7 +17,7 @@ Every set is executed in the same scene. Printed per scene: the success rate, th
 spread (mean of the three coordinates' standard deviations, mm) and the orientation spread
 (1 − the largest eigenvalue of the mean of q qᵀ: 0 for one orientation, 0.75 for uniform on S³);
 then pooled GSR with a Wilson 95 % interval and the HMC health records
-(:func:`diagnostics.sampler.sampler_health`). ``--out FILE`` writes everything as JSON.
+(:func:`inference.health.sampler_health`). ``--out FILE`` writes everything as JSON.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_sampler.py --scenes 10 [--pool 200000]
         [--objects /work/shared/assets/vgn/packed] [--model-dir DIR] [--out FILE]
@@ -73,7 +73,7 @@ def reference(post, n: int, pool: int, seed: int) -> tuple[dict, float]:
 
 
 def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start: bool):
-    from diagnostics.sampler import sampler_health
+    from inference.health import sampler_health
 
     chains = min(chains, n)
     draws = math.ceil(n / chains)
@@ -106,7 +106,7 @@ def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start
 
 
 def main() -> None:
-    from diagnostics.sampler import merge_health
+    from inference.health import merge_health
     from inference.models_store import load_trained
     from inference.posterior import sites_to_grasps
     from inference.snre import PRESETS

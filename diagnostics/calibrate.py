@@ -264,8 +264,8 @@ def _read_records(path: Path) -> dict[int, dict]:
 
 def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *,
               objects: str | None, scenes: int, seed: int, out: str | Path,
-              grasps: Sequence[int] | None = None, m_samples: int = 64, num_chains: int = 32,
-              warmup_steps: int = 50, num_steps: int = 6, members: bool = True,
+              grasps: Sequence[int] | None = None, m_samples: int = 64, num_chains: int = 16,
+              warmup_steps: int = 30, num_steps: int = 4, members: bool = True,
               control_truths: int = 4, levels: int = 51, n_boot: int = 1000,
               rounds: Sequence[int] | None = None, progress: bool = True) -> dict[str, Any]:
     """Coverage of every round of a trained model (module docstring); resumable.

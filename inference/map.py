@@ -23,8 +23,8 @@ Procedure (paper Sec. IV: 20 best of 1800 prior draws, 100 steps):
    support after every step (clamped to the bounds moved inwards by :math:`10^{-6}` of the
    interval's width, so that half-open supports such as ``Uniform``'s stay valid). The learning
    rate follows a cosine decay to zero over ``num_steps``. With ``patience``, the steps stop
-   early once no candidate's best value has risen by more than ``min_delta`` over the last
-   ``patience`` steps.
+   early once the best value of all (the MAP's) has not risen by more than ``min_delta`` over
+   the last ``patience`` steps.
 4. Each candidate keeps the best point it visited (so the result is never worse than its start);
    candidates are returned sorted by log joint.
 
@@ -195,8 +195,8 @@ def map_estimate(
             keeps the caller's. The steps move ``top_k`` points, too few for threads to share
             the work, while the prior draws and the ranking of all candidates run with the
             caller's threads.
-        patience: stop the steps once no candidate's best log joint has risen by more than
-            ``min_delta`` over this many steps; ``None`` always takes ``num_steps``.
+        patience: stop the steps once the best log joint of all candidates has not risen by
+            more than ``min_delta`` over this many steps; ``None`` always takes ``num_steps``.
         min_delta: the rise (in nats) that counts as progress for ``patience``.
         log_density: optional ``{site: (n, *shape)} → (n,)`` log joint used by the steps
             instead of a Pyro trace; it must equal the model's log joint (checked at the kept
@@ -309,7 +309,7 @@ def _refine(density: Callable, optims: dict[str, _SiteAdam], best: dict[str, Ten
             best_lp = _keep_better(best, best_lp, points, cur_d)
             history.append(best_lp)
             if patience is not None and len(history) > patience and not bool(
-                    (best_lp - history[-1 - patience] > min_delta).any()):
+                    best_lp.max() - history[-1 - patience].max() > min_delta):
                 break
         finite = torch.isfinite(cur_d)
         loss = -torch.where(finite, cur, cur.new_zeros(())).sum()

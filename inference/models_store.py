@@ -8,6 +8,7 @@ directory; :func:`load_trained` reads either kind.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -18,7 +19,7 @@ from typing import Any
 
 import torch
 
-from inference.posterior import GraspPosterior
+from inference.posterior import GraspPosterior, load_model_module
 
 __all__ = ["TrainedModel", "load_trained", "export_run", "shipped_model_dir", "SHIPPED"]
 
@@ -32,9 +33,11 @@ class TrainedModel:
     ratios: list[torch.nn.Module]
     info: dict[str, Any] = field(default_factory=dict)
 
-    def posterior(self, points, rounds: int | None = None) -> GraspPosterior:
+    def posterior(self, points, rounds: int | None = None, *,
+                  device: str | torch.device | None = None) -> GraspPosterior:
+        """The grasp posterior of a point cloud (``device``: the networks' when ``None``)."""
         used = self.ratios if rounds is None else self.ratios[:rounds]
-        return GraspPosterior(points, self.occupancy, used, model=self.model)
+        return GraspPosterior(points, self.occupancy, used, model=self.model, device=device)
 
 
 def shipped_model_dir(name: str = "packed_6dof") -> Path:
@@ -44,16 +47,27 @@ def shipped_model_dir(name: str = "packed_6dof") -> Path:
     return Path(str(resources.files("sbi_grasp") / "assets" / "models" / name))
 
 
-def load_trained(path: str | Path | None = None, model: str = "packed_6dof") -> TrainedModel:
-    """Load a run directory, an exported model folder, or (``None``) the shipped ``model``."""
+def load_trained(path: str | Path | None = None, model: str = "packed_6dof", *,
+                 device: str | torch.device | None = None) -> TrainedModel:
+    """Load a run directory, an exported model folder, or (``None``) the shipped ``model``.
+
+    The networks are loaded onto ``device`` (default: ``$SBI_GRASP_DEVICE``, else the CPU;
+    ``sbi-grasp --device`` sets it).
+    """
     from sbi_grasp.nets.checkpoint import load_checkpoint
+
+    device = torch.device(device if device is not None
+                          else os.environ.get("SBI_GRASP_DEVICE", "cpu"))
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device {str(device)!r}: CUDA is not available on this machine")
 
     root = Path(path) if path is not None else shipped_model_dir(model)
     if (root / "config.json").exists() and (root / "occupancy").is_dir():
         from inference.snre import load_run
 
         run = load_run(root)
-        return TrainedModel(run.config.model, run.occupancy, run.estimators,
+        return TrainedModel(run.config.model, run.occupancy.to(device),
+                            [e.to(device) for e in run.estimators],
                             {"run_dir": str(root), "metrics": run.metrics})
     info_path = root / "model.json"
     if not info_path.exists():
@@ -61,13 +75,39 @@ def load_trained(path: str | Path | None = None, model: str = "packed_6dof") -> 
             f"{root} holds no trained model (neither an SNRE run directory nor a model folder "
             "with model.json); train one with `sbi-grasp train`")
     info = json.loads(info_path.read_text())
-    occ, _, _ = load_checkpoint(root / "occupancy.pt", kind="ConvOccupancyNet")
+    occ, _, _ = load_checkpoint(root / "occupancy.pt", kind="ConvOccupancyNet",
+                                map_location=device)
+    dof = load_model_module(info["model"]).DOF
     ratios = []
     t = 0
     while (root / f"ratio-{t}.pt").exists():
-        ratios.append(load_checkpoint(root / f"ratio-{t}.pt", kind="RatioEnsemble")[0])
+        ens = load_checkpoint(root / f"ratio-{t}.pt", kind="RatioEnsemble",
+                              map_location=device)[0]
+        if ens.config.member.dof != dof:
+            raise ValueError(f"{root / 'model.json'} names the {dof}-DoF model file "
+                             f"{info['model']!r} but {root / f'ratio-{t}.pt'} holds a "
+                             f"{ens.config.member.dof}-DoF ratio ensemble")
+        ratios.append(ens)
         t += 1
     return TrainedModel(info["model"], occ, ratios, info)
+
+
+def _portable_input(value: str | None, run_dir: Path) -> str | None:
+    """An input path as a name that means the same on another machine.
+
+    A VGN object set (``.../vgn/packed``) becomes ``vgn/packed``; a path inside the run
+    directory becomes ``<run>/...``; anything else is kept as given.
+    """
+    if value is None:
+        return None
+    path = Path(value)
+    parts = path.parts
+    if "vgn" in parts:
+        return "/".join(parts[parts.index("vgn"):])
+    try:
+        return "<run>/" + str(path.resolve().relative_to(run_dir.resolve()))
+    except ValueError:
+        return value
 
 
 def export_run(run_dir: str | Path, dest: str | Path, info: dict[str, Any] | None = None) -> Path:
@@ -83,7 +123,12 @@ def export_run(run_dir: str | Path, dest: str | Path, info: dict[str, Any] | Non
     shutil.copy2(Path(run_dir) / "occupancy" / "net.pt", tmp / "occupancy.pt")
     for t in range(len(run.estimators)):
         shutil.copy2(Path(run_dir) / f"round-{t}" / "ratio.pt", tmp / f"ratio-{t}.pt")
-    record = {"model": run.config.model, "config": run.config.to_dict(),
+    config = run.config.to_dict()
+    for key in ("objects", "occupancy_from"):  # no machine paths: named data sets / repo paths
+        config[key] = _portable_input(config.get(key), Path(run_dir))
+    record = {"model": run.config.model, "config": config,
+              "networks": {"occupancy": dataclasses.asdict(run.occupancy.config),
+                           "ratios": [dataclasses.asdict(e.config) for e in run.estimators]},
               "table_ii": run.table_ii, **(info or {})}
     (tmp / "model.json").write_text(json.dumps(record, indent=2, default=str))
     if dest.exists():

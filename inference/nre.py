@@ -153,7 +153,8 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
                 lr: float = 1e-3, val_fraction: float = 0.1, patience: int = 10,
                 loss: str = "nre", lam: float = 100.0, seed: int = 0,
                 split_seed: int | None = None, planes: Planes | None = None,
-                encoder: str = "frozen", progress: bool = True) -> dict[str, Any]:
+                encoder: str = "frozen", progress: bool = True,
+                device: str | torch.device | None = None) -> dict[str, Any]:
     """Train ``estimator`` (in place) to classify joint against marginal tuples, with Adam.
 
     Args:
@@ -177,6 +178,9 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
         encoder: ``"frozen"`` (shared planes, computed once) or ``"finetune"`` (the occupancy
             network is trained jointly, in place).
         progress: show a tqdm bar (steps, rate, ETA, losses).
+        device: where to train (``"cpu"``, ``"cuda"``); the estimator and the occupancy
+            network are moved there (and stay), the data is copied there. ``None``: the
+            estimator's device.
 
     Returns:
         History dict: per-epoch ``train_loss``, ``val_loss``, ``val_accuracy``; ``best_epoch``,
@@ -195,8 +199,14 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
         if not isinstance(v, int) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name} must be a positive int, got {v!r}")
     criterion = NRELoss() if loss == "nre" else BNRELoss(lam)
-    dtype = estimator.head_mlp[-1].weight.dtype
-    points, grasps = points.to(dtype), grasps.to(dtype)
+    dtype = estimator.dtype
+    dev = _device_of(estimator) if device is None else torch.device(device)
+    estimator.to(dev)
+    occupancy_net.to(dev)
+    points, grasps = points.to(dev, dtype), grasps.to(dev, dtype)
+    success = success.to(dev)
+    if planes is not None:
+        planes = planes.to(dev)
     n_scenes, M = grasps.shape[:2]
     train_idx, val_idx = split_scenes(
         n_scenes, val_fraction, np.random.default_rng(seed if split_seed is None else split_seed))
@@ -295,7 +305,8 @@ def train_ratio(estimator: RatioEstimator, occupancy_net: ConvOccupancyNet, poin
 
 def train_ensemble(config: RatioConfig, occupancy_net: ConvOccupancyNet, points: Tensor,
                    grasps: Tensor, success: Tensor, *, n_members: int = 5, seed: int = 0,
-                   progress: bool = True, **train_kwargs: Any) -> RatioEnsemble:
+                   progress: bool = True, device: str | torch.device | None = None,
+                   **train_kwargs: Any) -> RatioEnsemble:
     """Train ``n_members`` estimators (eq. 11) on one data set with a shared frozen encoder.
 
     Members differ by their initialisation and data order (seeds spawned from ``seed`` with
@@ -308,6 +319,8 @@ def train_ensemble(config: RatioConfig, occupancy_net: ConvOccupancyNet, points:
         n_members: ensemble size (5 in the paper).
         seed: root seed.
         progress: show tqdm bars.
+        device: where to train (``None``: the occupancy network's device); the members and
+            the occupancy network end there.
         **train_kwargs: passed to :func:`train_ratio` (``epochs``, ``batch_size``, ``lr``,
             ``val_fraction``, ``patience``, ``loss``, ``lam``).
 
@@ -321,15 +334,22 @@ def train_ensemble(config: RatioConfig, occupancy_net: ConvOccupancyNet, points:
         if key in train_kwargs:
             raise TypeError(f"train_ensemble sets {key!r} itself")
     check_points(points, config.workspace_size)
-    planes = encode_scenes(occupancy_net, points)
+    dev = _device_of(occupancy_net) if device is None else torch.device(device)
+    occupancy_net.to(dev)
+    planes = encode_scenes(occupancy_net, points.to(dev))
     members, histories = [], []
     for child in np.random.SeedSequence(seed).spawn(n_members):
         member_seed = int(child.generate_state(1)[0])
         est = RatioEstimator(config, seed=member_seed)
         histories.append(train_ratio(est, occupancy_net, points, grasps, success,
                                      seed=member_seed, split_seed=seed, planes=planes,
-                                     progress=progress, **train_kwargs))
+                                     progress=progress, device=dev, **train_kwargs))
         members.append(est)
     ensemble = RatioEnsemble(members).eval()
     ensemble.training_histories = histories
     return ensemble
+
+
+def _device_of(module: torch.nn.Module) -> torch.device:
+    p = next(iter(module.parameters()), None)
+    return p.device if p is not None else torch.device("cpu")

@@ -69,17 +69,18 @@ def _evaluate(net: ConvOccupancyNet, points: Tensor, query_points: Tensor, label
     """Mean BCE over all queries and the IoU of every scene."""
     net.eval()
     logit_threshold = math.log(threshold / (1 - threshold))
+    dev = next(net.parameters()).device
     total, count, ious = 0.0, 0, []
     for start in range(0, points.shape[0], batch_size):
         sl = slice(start, start + batch_size)
-        y = labels[sl].float()
-        logits = net(points[sl], query_points[sl], validate=False)
+        y = labels[sl].to(dev).float()
+        logits = net(points[sl].to(dev), query_points[sl].to(dev), validate=False)
         total += float(F.binary_cross_entropy_with_logits(logits, y, reduction="sum"))
         count += y.numel()
-        pred, true = logits > logit_threshold, labels[sl].bool()
+        pred, true = logits > logit_threshold, labels[sl].to(dev).bool()
         inter = (pred & true).sum(-1).double()
         union = (pred | true).sum(-1).double()
-        ious.append(torch.where(union > 0, inter / union.clamp_min(1), 1.0).numpy())
+        ious.append(torch.where(union > 0, inter / union.clamp_min(1), 1.0).cpu().numpy())
     return total / max(count, 1), np.concatenate(ious)
 
 
@@ -110,8 +111,8 @@ def occupancy_iou(net: ConvOccupancyNet, points: Tensor, query_points: Tensor, l
 def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor, labels: Tensor,
                     *, epochs: int = 50, batch_size: int = 8, queries_per_scene: int | None = None,
                     lr: float = 1e-4, val_fraction: float = 0.1, patience: int = 10,
-                    threshold: float = 0.5, seed: int = 0,
-                    progress: bool = True) -> dict[str, Any]:
+                    threshold: float = 0.5, seed: int = 0, progress: bool = True,
+                    device: str | torch.device | None = None) -> dict[str, Any]:
     """Fit ``net`` by BCE on occupancy labels with Adam and early stopping (in place).
 
     Args:
@@ -130,6 +131,8 @@ def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor,
         threshold: occupancy probability threshold of the IoU.
         seed: seeds the split, the scene order and the query subsets.
         progress: show a tqdm bar (steps, rate, ETA, current losses).
+        device: where to train (``"cpu"``, ``"cuda"``); the network is moved there (and stays)
+            and the data copied there. ``None``: the network's device.
 
     Returns:
         History dict: ``train_loss``, ``val_loss``, ``val_iou`` (per epoch lists), ``best_epoch``,
@@ -143,8 +146,10 @@ def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor,
     rng = np.random.default_rng(seed)
     train_idx, val_idx = split_scenes(points.shape[0], val_fraction, rng)
     dtype = next(net.parameters()).dtype
-    points, query_points = points.to(dtype), query_points.to(dtype)
-    labels = labels.bool()
+    dev = next(net.parameters()).device if device is None else torch.device(device)
+    net.to(dev)
+    points, query_points = points.to(dev, dtype), query_points.to(dev, dtype)
+    labels = labels.to(dev).bool()
     K = query_points.shape[1]
     k = K if queries_per_scene is None else min(K, queries_per_scene)
     opt = torch.optim.Adam(net.parameters(), lr=lr)
@@ -160,9 +165,10 @@ def train_occupancy(net: ConvOccupancyNet, points: Tensor, query_points: Tensor,
             order = rng.permutation(train_idx)
             total, n = 0.0, 0
             for start in range(0, len(order), batch_size):
-                sid = torch.from_numpy(order[start:start + batch_size])
+                sid = torch.from_numpy(order[start:start + batch_size]).to(dev)
                 if k < K:
-                    pick = torch.from_numpy(np.argsort(rng.random((len(sid), K)), 1)[:, :k])
+                    pick = torch.from_numpy(np.argsort(rng.random((len(sid), K)), 1)[:, :k]
+                                            ).to(dev)
                     x = query_points[sid[:, None], pick]
                     y = labels[sid[:, None], pick]
                 else:

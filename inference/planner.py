@@ -19,7 +19,14 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from inference.posterior import GraspPosterior, sites_to_grasps
+from inference.posterior import (
+    MAP_LR,
+    MAP_PATIENCE,
+    MAP_STEPS,
+    GraspPosterior,
+    module_on_device,
+    sites_to_grasps,
+)
 from sbi_grasp.data.proposals import uniform_positions
 from sbi_grasp.geometry import random_quat
 
@@ -27,14 +34,18 @@ __all__ = ["MapPlanner", "PosteriorSamplePlanner", "BestOfProposalPlanner", "Heu
 
 
 class _PosteriorPlanner:
-    def __init__(self, occupancy, ratios: Sequence[torch.nn.Module], model: str) -> None:
-        self.occupancy = occupancy
-        self.ratios = list(ratios)
+    def __init__(self, occupancy, ratios: Sequence[torch.nn.Module], model: str,
+                 device: str | torch.device | None = None) -> None:
+        # Networks on another device are copied there once, not at every plan.
+        self.device = None if device is None else torch.device(device)
+        self.occupancy = occupancy if device is None else module_on_device(occupancy, self.device)
+        self.ratios = [r if device is None else module_on_device(r, self.device) for r in ratios]
         self.model = model
         self.last: dict = {}
 
     def posterior(self, points: np.ndarray) -> GraspPosterior:
-        post = GraspPosterior(points, self.occupancy, self.ratios, model=self.model)
+        post = GraspPosterior(points, self.occupancy, self.ratios, model=self.model,
+                              device=self.device)
         self._encoded = (np.array(points, dtype=np.float32), post)
         return post
 
@@ -50,36 +61,44 @@ class _PosteriorPlanner:
             post = self.posterior(cloud)
         q = torch.as_tensor(np.asarray(queries), dtype=torch.float32, device=post.device)
         with torch.no_grad():
-            out = [torch.sigmoid(post.context.occupancy_logits(chunk))
-                   for chunk in q.split(65536)]
+            out = [torch.sigmoid(post.context.occupancy_logits(chunk)) for chunk in q.split(65536)]
         return torch.cat(out).cpu().double().numpy() if out else np.zeros(0)
 
 
 class MapPlanner(_PosteriorPlanner):
-    """MAP grasp and its refined runners-up (``num_candidates`` / ``top_k`` / ``num_steps``)."""
+    """MAP grasp and its refined runners-up (the settings of :meth:`GraspPosterior.map`).
+
+    ``MapPlanner(..., proposal="prior", num_steps=100, patience=None, lr=0.01,
+    trace_free=False)`` plans with the paper's settings (exact p_0 candidates, 100 steps).
+    """
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
-                 num_candidates: int = 1800, top_k: int = 20, num_steps: int = 100,
-                 name: str | None = None) -> None:
-        super().__init__(occupancy, ratios, model)
+                 num_candidates: int = 1800, top_k: int = 20, num_steps: int = MAP_STEPS,
+                 proposal: str = "grid", patience: int | None = MAP_PATIENCE,
+                 lr: float | dict = MAP_LR, trace_free: bool = True,
+                 device: str | torch.device | None = None, name: str | None = None) -> None:
+        super().__init__(occupancy, ratios, model, device)
         self.num_candidates, self.top_k, self.num_steps = num_candidates, top_k, num_steps
+        self.settings = {"proposal": proposal, "patience": patience, "lr": lr,
+                         "trace_free": trace_free}
         self.name = name or f"MAP ({model})"
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         post = self.posterior(points)
         res = post.map(num_candidates=self.num_candidates, top_k=self.top_k,
                        num_steps=self.num_steps, seed=int(rng.integers(2**31 - 1)),
-                       return_all=True)
+                       return_all=True, **self.settings)
         self.last = res
-        return res["grasps"].double().numpy()
+        return res["grasps"].double().cpu().numpy()
 
 
 class PosteriorSamplePlanner(_PosteriorPlanner):
     """One grasp drawn from the posterior (GeodesicHMC, several chains, last draw of one)."""
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *, num_chains: int = 16,
-                 warmup_steps: int = 50, name: str | None = None) -> None:
-        super().__init__(occupancy, ratios, model)
+                 warmup_steps: int = 50, device: str | torch.device | None = None,
+                 name: str | None = None) -> None:
+        super().__init__(occupancy, ratios, model, device)
         self.num_chains, self.warmup_steps = num_chains, warmup_steps
         self.name = name or f"posterior sample ({model})"
 
@@ -89,7 +108,7 @@ class PosteriorSamplePlanner(_PosteriorPlanner):
                             seed=int(rng.integers(2**31 - 1)))
         grasps = sites_to_grasps(sites["x"], sites["q"])
         self.last = sites
-        return grasps[rng.permutation(len(grasps))].double().numpy()
+        return grasps[rng.permutation(len(grasps))].double().cpu().numpy()
 
 
 class BestOfProposalPlanner(_PosteriorPlanner):
@@ -99,10 +118,10 @@ class BestOfProposalPlanner(_PosteriorPlanner):
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
                  proposal: str = "p0", num_candidates: int = 1800, top_k: int = 20,
-                 name: str | None = None) -> None:
+                 device: str | torch.device | None = None, name: str | None = None) -> None:
         if proposal not in ("uniform", "p0"):
             raise ValueError(f"proposal must be 'uniform' or 'p0', got {proposal!r}")
-        super().__init__(occupancy, ratios, model)
+        super().__init__(occupancy, ratios, model, device)
         self.proposal, self.num_candidates, self.top_k = proposal, num_candidates, top_k
         self.name = name or f"best of {proposal} ({model})"
 
@@ -112,19 +131,22 @@ class BestOfProposalPlanner(_PosteriorPlanner):
         if self.proposal == "p0":
             sites = post.sample_prior(n, seed=int(rng.integers(2**31 - 1)))
         else:
-            x = torch.as_tensor(uniform_positions(n, rng), dtype=torch.float32)
+            x = torch.as_tensor(uniform_positions(n, rng), dtype=torch.float32,
+                                device=post.device)
             if post.dof == 6:
-                q = torch.as_tensor(random_quat(n, rng), dtype=torch.float32)
+                q = torch.as_tensor(random_quat(n, rng), dtype=torch.float32,
+                                    device=post.device)
             else:
                 th = rng.uniform(0, 2 * np.pi, n)
-                q = torch.as_tensor(np.stack([np.cos(th), np.sin(th)], -1), dtype=torch.float32)
+                q = torch.as_tensor(np.stack([np.cos(th), np.sin(th)], -1),
+                                    dtype=torch.float32, device=post.device)
             sites = {"x": x, "q": q}
         with torch.no_grad():
             lp = post.log_prob(sites["x"], sites["q"])
         order = torch.argsort(lp, descending=True)[: self.top_k]
         order = order[torch.isfinite(lp[order])]
         self.last = {"log_probs": lp[order]}
-        return sites_to_grasps(sites["x"][order], sites["q"][order]).double().numpy()
+        return sites_to_grasps(sites["x"][order], sites["q"][order]).double().cpu().numpy()
 
 
 class HeuristicPlanner:

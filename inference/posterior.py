@@ -34,9 +34,9 @@ __all__ = ["GraspPosterior", "load_model_module", "sites_to_grasps", "grasps_to_
 
 #: The MAP's default step rule: at most this many Riemannian Adam steps with these learning
 #: rates, stopped once the refined candidates stop improving for ``MAP_PATIENCE`` steps.
-MAP_STEPS = 100
-MAP_PATIENCE: int | None = None
-MAP_LR: float | dict = 0.01
+MAP_STEPS = 30
+MAP_PATIENCE: int | None = 5
+MAP_LR: float | dict = {"x": 0.003, "q": 0.1}
 #: Cells per axis of the grid proposal (:class:`~models.priors.GridProposal`).
 GRID_RESOLUTION = 24
 #: An occupancy probability below this everywhere means the network sees nothing to grasp.
@@ -104,8 +104,8 @@ class GraspPosterior:
         self.device = torch.device(device) if device is not None else _module_device(occupancy)
         # The caller's networks are left as they are: copies where they live elsewhere, and
         # evaluation mode only while the scene is encoded and bound.
-        self.occupancy = _on_device(occupancy, self.device)
-        self.ratios = [_on_device(r, self.device) for r in ratios]
+        self.occupancy = module_on_device(occupancy, self.device)
+        self.ratios = [module_on_device(r, self.device) for r in ratios]
         pts = torch.as_tensor(np.asarray(points), dtype=torch.float32)
         if pts.ndim != 2 or pts.shape[-1] != 3:
             raise ValueError(f"points must have shape (N, 3), got {tuple(pts.shape)}")
@@ -295,7 +295,7 @@ class GraspPosterior:
         Chains start from ``num_chains`` distinct points resampled, by their learned-ratio
         weights and without replacement, from ``init_from_prior`` (default 32 × chains) exact
         prior samples, so warm-up starts close to the typical set of the posterior
-        (:meth:`_initial_points`; the health of a run: :func:`diagnostics.sampler.sampler_health`
+        (:meth:`initial_points`; the health of a run: :func:`inference.health.sampler_health`
         with ``self.last_init``).
 
         Returns ``{"x": (num_samples * num_chains, 3), "q": (..., 4|2)}`` (draws then chains
@@ -311,7 +311,7 @@ class GraspPosterior:
         num_steps = _check_count("num_steps", num_steps)
         if init_from_prior is not None:
             init_from_prior = _check_count("init_from_prior", init_from_prior)
-        init = self._initial_points(num_chains, init_from_prior or 32 * num_chains, seed)
+        init = self.initial_points(num_chains, init_from_prior or 32 * num_chains, seed)
         kernel = GeodesicHMC(self.conditioned_model(), step_size=step_size, num_steps=num_steps,
                              num_chains=num_chains, init_params=init, seed=seed)
         mcmc = MCMC(kernel, num_samples=num_samples, warmup_steps=warmup_steps,
@@ -323,7 +323,7 @@ class GraspPosterior:
                if k in ("x", "q")}
         return (out, mcmc) if return_mcmc else out
 
-    def _initial_points(self, num_chains: int, pool: int, seed: int | None) -> dict:
+    def initial_points(self, num_chains: int, pool: int, seed: int | None) -> dict:
         """Sampling-importance-resampling from exact prior draws: chains start near p̂.
 
         The pool is drawn from p_0 itself, so the importance weights are the learned ratios
@@ -357,7 +357,8 @@ class GraspPosterior:
 
     def map(self, *, num_candidates: int = 1800, top_k: int = 20, num_steps: int = MAP_STEPS,
             seed: int | None = None, return_all: bool = False, proposal: str = "grid",
-            patience: int | None = MAP_PATIENCE, lr: float | dict = MAP_LR) -> dict:
+            patience: int | None = MAP_PATIENCE, lr: float | dict = MAP_LR,
+            trace_free: bool = True) -> dict:
         """MAP grasp (eqs. 12-16) from ``num_candidates`` candidates ranked by the density.
 
         Args:
@@ -372,9 +373,11 @@ class GraspPosterior:
             patience: stop once no refined candidate rose by 1e-3 over this many steps
                 (``None``: always ``num_steps``).
             lr: the steps' learning rate, one float or ``{"x": ..., "q": ...}``.
+            trace_free: the steps evaluate :meth:`log_density` (checked against the model's
+                trace first) instead of tracing the model at every step.
 
-        ``map(proposal="prior", num_steps=100, patience=None, lr=0.01)`` is the paper's
-        procedure (Sec. IV: the 20 best of 1800 prior draws, 100 steps).
+        ``map(proposal="prior", num_steps=100, patience=None, lr=0.01, trace_free=False)``
+        is the paper's procedure (Sec. IV: the 20 best of 1800 prior draws, 100 steps).
 
         Returns ``{"grasp": (7,), "x", "q", "log_prob", "steps"}`` (steps: the steps taken)
         and with ``return_all`` the refined candidates (best first) as ``"grasps": (top_k, 7)``,
@@ -395,7 +398,8 @@ class GraspPosterior:
         with self._device_scope():
             res = map_estimate(self.conditioned_model(), candidates=cands, top_k=top_k,
                                num_steps=num_steps, return_all=True, seed=seed,
-                               patience=patience, lr=lr, log_density=self.log_density)
+                               patience=patience, lr=lr,
+                               log_density=self.log_density if trace_free else None)
         out = {"x": res["x"].detach(), "q": res["q"].detach(),
                "log_prob": res["log_prob"].detach(), "steps": res["steps"]}
         out["grasp"] = sites_to_grasps(out["x"], out["q"])
@@ -418,7 +422,7 @@ def _module_device(module: torch.nn.Module) -> torch.device:
     return p.device if p is not None else torch.device("cpu")
 
 
-def _on_device(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
+def module_on_device(module: torch.nn.Module, device: torch.device) -> torch.nn.Module:
     """The caller's module where it already lives on ``device``, else a copy moved there."""
     if all(p.device == device for p in module.parameters()) and all(
             b.device == device for b in module.buffers()):

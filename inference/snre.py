@@ -25,6 +25,7 @@ Run directory::
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -67,6 +68,7 @@ class SNREConfig:
     hmc_chains: int = 32
     hmc_warmup: int = 30
     hmc_steps: int = 6
+    hmc_candidates: int = 1
     scenes_per_shard: int = 4
     workers: int = 1
     ray_address: str | None = None
@@ -75,7 +77,7 @@ class SNREConfig:
 
     def __post_init__(self) -> None:
         for name in ("occupancy_scenes", "scenes_per_round", "grasps_per_scene", "members",
-                     "epochs", "heldout_scenes", "heldout_grasps", "hmc_chains",
+                     "epochs", "heldout_scenes", "heldout_grasps", "hmc_chains", "hmc_candidates",
                      "occupancy_epochs", "scenes_per_shard", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
@@ -92,10 +94,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     "smoke": dict(occupancy_scenes=6, occupancy_epochs=3, scenes_per_round=6,
                   grasps_per_scene=48, members=2, epochs=2, heldout_scenes=3,
                   heldout_grasps=48, hmc_chains=16, hmc_warmup=10, hmc_steps=4),
-    # One workstation, about two hours on 2 cores.
+    # One workstation: under an hour on 2 cores for two rounds (BENCHMARKS.md).
     "default": dict(occupancy_scenes=480, occupancy_epochs=30, scenes_per_round=240,
                     grasps_per_scene=200, members=5, epochs=15, heldout_scenes=30,
-                    heldout_grasps=150, hmc_chains=50, hmc_warmup=20, hmc_steps=4,
+                    heldout_grasps=150, hmc_chains=10, hmc_warmup=20, hmc_steps=4,
+                    hmc_candidates=64,
                     scenes_per_shard=8, workers=2),
     # The paper's budget (7500 scenes × 4000 grasps per round, 5 members, 80 epochs): a cluster.
     "paper": dict(occupancy_scenes=7500, occupancy_epochs=80, scenes_per_round=7500,
@@ -108,14 +111,20 @@ PRESETS: dict[str, dict[str, Any]] = {
 class RunProposal:
     """The proposal p_t of a run: p_0 with no ratios, else p_0 Π_{k<t} r̂_k by GeodesicHMC.
 
+    With ``config.hmc_candidates`` K > 1 every HMC transition is followed by a global i-SIR
+    move among K points (:mod:`inference.isir`), so the chains cross between modes. With
+    ``health_log`` set, the health of every scene's chains
+    (:func:`~inference.health.sampler_health`) is appended to that file as one JSON line.
     Picklable (it holds paths; networks are loaded lazily in each worker).
     """
 
-    def __init__(self, run_dir: str | Path, rounds_used: int, config: SNREConfig) -> None:
+    def __init__(self, run_dir: str | Path, rounds_used: int, config: SNREConfig,
+                 health_log: str | Path | None = None) -> None:
         self.run_dir = str(run_dir)
         self.rounds_used = rounds_used
         self.config = config
         self.name = f"p{rounds_used}"
+        self.health_log = None if health_log is None else str(health_log)
         self._nets = None
 
     def __getstate__(self) -> dict:
@@ -144,13 +153,34 @@ class RunProposal:
         if self.rounds_used == 0:
             sites = post.sample_prior(n, seed=seed)
         else:
-            chains = min(self.config.hmc_chains, n)
-            draws = math.ceil(n / chains)
-            sites = post.sample(draws, num_chains=chains, warmup_steps=self.config.hmc_warmup,
-                                num_steps=self.config.hmc_steps, seed=seed)
-            keep = torch.as_tensor(rng.permutation(draws * chains)[:n])
+            sites = self._sample_chains(post, points, n, seed)
+            keep = torch.as_tensor(rng.permutation(len(sites["x"]))[:n])
             sites = {k: v[keep] for k, v in sites.items()}
         return sites_to_grasps(sites["x"], sites["q"]).double().numpy()
+
+    def _sample_chains(self, post: GraspPosterior, points, n: int, seed: int) -> dict:
+        from inference.health import sampler_health
+        from inference.isir import sample_with_global_moves
+
+        cfg = self.config
+        chains = min(cfg.hmc_chains, n)
+        draws = math.ceil(n / chains)
+        if cfg.hmc_candidates > 1:
+            grouped, info = sample_with_global_moves(
+                post, draws, num_chains=chains, warmup_steps=cfg.hmc_warmup,
+                num_steps=cfg.hmc_steps, candidates=cfg.hmc_candidates, seed=seed)
+            health = sampler_health((info["kernel"], grouped, cfg.hmc_warmup), info["init"])
+            health["global_moves_accepted"] = info["moved"]
+            sites = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
+        else:
+            sites, mcmc = post.sample(draws, num_chains=chains, warmup_steps=cfg.hmc_warmup,
+                                      num_steps=cfg.hmc_steps, seed=seed, return_mcmc=True)
+            health = sampler_health(mcmc, post.last_init)
+        if self.health_log is not None:
+            key = hashlib.sha1(np.ascontiguousarray(points, np.float32).tobytes()).hexdigest()
+            with open(self.health_log, "a") as fh:  # one short line: an atomic append
+                fh.write(json.dumps({"scene": key[:16], **health}) + "\n")
+        return sites
 
 
 @dataclass
@@ -195,6 +225,34 @@ def _simulate(config: SNREConfig, out: Path, *, scenes: int, grasps: int, propos
                     executor=executor_from_options(config.workers, config.ray_address))
 
 
+def _record_health(table: dict, key: str, log: Path, metrics_path: Path,
+                   metrics: dict | None = None) -> None:
+    """``table[key]["sampler"]``: the merged health of the scenes logged in ``log``."""
+    from inference.health import merge_health
+
+    if not log.exists():
+        return
+    per_scene = {}
+    for line in log.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by a kill
+            continue
+        per_scene[rec.pop("scene")] = rec  # a scene simulated again (resume) counts once
+    if per_scene:
+        table.setdefault(key, {})["sampler"] = merge_health(list(per_scene.values()))
+        _atomic_json(metrics_path, table if metrics is None else metrics)
+
+
+def _network_changed(root: Path, what: str, stored: Any, expected: Any) -> str:
+    a, b = dataclasses.asdict(stored), dataclasses.asdict(expected)
+    diffs = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+    return (f"{root}: {what} was trained with another network configuration than this code "
+            f"builds (differs in {diffs}: stored {[a.get(k) for k in diffs]}, now "
+            f"{[b.get(k) for k in diffs]}); resume it with the code that made it, or start "
+            f"another run_dir")
+
+
 def _tensors(data: dict[str, np.ndarray], dof: int):
     points = torch.as_tensor(data["points"], dtype=torch.float32)
     grasps = grasps_to_sites(data["grasps"], dof)
@@ -203,7 +261,8 @@ def _tensors(data: dict[str, np.ndarray], dof: int):
 
 
 def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = "runs/snre",
-             progress: bool = True, **overrides: Any) -> SNREResult:
+             progress: bool = True, device: str | None = None,
+             **overrides: Any) -> SNREResult:
     """Run (or resume) SNRE for ``rounds`` rounds; returns an :class:`SNREResult`.
 
     Args:
@@ -211,6 +270,8 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
         preset: ``smoke``, ``default`` or ``paper`` (:data:`PRESETS`).
         run_dir: the run directory (created; reused to resume).
         progress: progress bars.
+        device: where the networks train (``"cpu"``, ``"cuda"``; ``None``: the CPU); the
+            simulator stays on the CPU.
         **overrides: any :class:`SNREConfig` field (``model``, ``objects``, ``seed``, sizes).
     """
     from inference.nre import train_ensemble
@@ -219,7 +280,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     from sbi_grasp.data.proposals import UniformProposal
     from sbi_grasp.nets.checkpoint import load_checkpoint, save_checkpoint
     from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
-    from sbi_grasp.nets.ratio import RatioConfig
+    from sbi_grasp.nets.ratio import RatioConfig, RatioEnsembleConfig
 
     if rounds < 0:
         raise ValueError(f"rounds must be ≥ 0, got {rounds}")
@@ -236,6 +297,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
         stored.setdefault("scenario", "packed")  # a run recorded without it is packed
+        stored.setdefault("hmc_candidates", 1)  # a run recorded without it had no global moves
         if stored != json.loads(json.dumps(config.to_dict())):
             diffs = sorted(k for k in stored if stored[k] != config.to_dict().get(k))
             raise ValueError(f"{root} holds a run with another configuration (differs in "
@@ -262,28 +324,34 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
             config, occ_dir / "data", scenes=config.occupancy_scenes, grasps=1,
             proposal=UniformProposal(), seed=int(seeds[0]), split="train", progress=progress)
         data = load_dataset(datasets["occupancy"])
-        torch.manual_seed(int(seeds[1]))
-        occ = ConvOccupancyNet(ConvONetConfig())
+        with torch.random.fork_rng(devices=[]):  # the caller's global stream is left alone
+            torch.manual_seed(int(seeds[1]))
+            occ = ConvOccupancyNet(ConvONetConfig())
         t0 = time.perf_counter()
         history = train_occupancy(
             occ, torch.as_tensor(data["points"]), torch.as_tensor(data["occ_points"]),
             torch.as_tensor(data["occ_labels"]), epochs=config.occupancy_epochs,
             batch_size=config.occupancy_batch, lr=config.occupancy_lr, seed=int(seeds[1]),
-            progress=progress)
+            progress=progress, device=device)
         metrics["occupancy"] = {"history": history, "seconds": time.perf_counter() - t0}
         save_checkpoint(occ_path, occ, occ.config, extra={"run": str(root)})
         _atomic_json(metrics_path, metrics)
-    occ, _, _ = load_checkpoint(occ_path, kind="ConvOccupancyNet")
+    occ, occ_config, _ = load_checkpoint(occ_path, kind="ConvOccupancyNet")
+    if config.occupancy_from is None and occ_config != ConvONetConfig():
+        raise ValueError(_network_changed(root, "the occupancy network (occupancy/net.pt)",
+                                          occ_config, ConvONetConfig()))
 
     # 2. Rounds: simulate from p_t, train r̂_t.
     estimators = []
     ratio_config = RatioConfig.for_occupancy(occ.config, dof=module.DOF)
     for t in range(rounds):
         rdir = root / f"round-{t}"
-        proposal = RunProposal(root, t, config)
+        rdir.mkdir(parents=True, exist_ok=True)
+        proposal = RunProposal(root, t, config, health_log=rdir / "sampler.jsonl")
         datasets[f"round-{t}"] = _simulate(
             config, rdir / "data", scenes=config.scenes_per_round, grasps=config.grasps_per_scene,
             proposal=proposal, seed=int(seeds[2]) + t, split="train", progress=progress)
+        _record_health(metrics, f"round-{t}", rdir / "sampler.jsonl", metrics_path)
         ratio_path = rdir / "ratio.pt"
         if not ratio_path.exists():
             data = load_dataset(datasets[f"round-{t}"])
@@ -291,21 +359,28 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
             t0 = time.perf_counter()
             ensemble = train_ensemble(
                 ratio_config, occ, points, grasps, success, n_members=config.members,
-                seed=int(seeds[3]) + t, progress=progress, epochs=config.epochs,
+                seed=int(seeds[3]) + t, progress=progress, device=device, epochs=config.epochs,
                 batch_size=config.batch_size, patience=config.patience, loss=config.loss)
-            metrics[f"round-{t}"] = {
+            metrics.setdefault(f"round-{t}", {}).update({
                 "grasps": int(success.numel()), "positives": int(success.sum()),
                 "success_rate": float(success.float().mean()),
                 "seconds": time.perf_counter() - t0,
-                "histories": getattr(ensemble, "training_histories", None)}
+                "histories": getattr(ensemble, "training_histories", None)})
             save_checkpoint(ratio_path, ensemble, ensemble.config, extra={"round": t})
             _atomic_json(metrics_path, metrics)
-        estimators.append(load_checkpoint(ratio_path, kind="RatioEnsemble")[0])
+        ensemble, ens_config, _ = load_checkpoint(ratio_path, kind="RatioEnsemble")
+        expected = RatioEnsembleConfig(member=ratio_config, n_members=config.members)
+        if ens_config != expected:
+            raise ValueError(_network_changed(root, f"the ratio ensemble of round {t} "
+                                              f"(round-{t}/ratio.pt)", ens_config, expected))
+        estimators.append(ensemble)
 
     # 3. Table II: the success rate of grasps drawn from each proposal on held-out scenes.
     heldout = metrics.setdefault("heldout", {})
+    (root / "heldout").mkdir(parents=True, exist_ok=True)
     proposals = [("uniform", UniformProposal())] + [
-        (f"p{t}", RunProposal(root, t, config)) for t in range(rounds + 1)]
+        (f"p{t}", RunProposal(root, t, config, health_log=root / "heldout" / f"p{t}.sampler.jsonl"))
+        for t in range(rounds + 1)]
     for name, proposal in proposals:
         hdir = root / "heldout" / name
         datasets[f"heldout/{name}"] = _simulate(
@@ -320,6 +395,10 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
                                                     minlength=len(data["reasons"])).tolist(),
                              "reason_names": list(data["reasons"])}
             _atomic_json(metrics_path, metrics)
+        if name != "uniform" and name != "p0":
+            heldout.setdefault(name, {})
+            _record_health(heldout, name, root / "heldout" / f"{name}.sampler.jsonl",
+                           metrics_path, metrics)
     if "iou_heldout" not in metrics.get("occupancy", {}):
         data = load_dataset(root / "heldout" / "uniform")
         iou = occupancy_iou(occ, torch.as_tensor(data["points"]),

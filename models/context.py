@@ -64,7 +64,7 @@ class GraspContext:
             from sbi_grasp.nets.convonet import BoundOccupancy
 
             bound = self._bound = (self.occupancy, self.planes,
-                                   BoundOccupancy(self.occupancy, self.planes))
+                                   _constants(BoundOccupancy(self.occupancy, self.planes)))
         return bound[2](x)
 
 
@@ -156,3 +156,20 @@ class learned_likelihood(Messenger):  # noqa: N801 — used like Pyro's lowercas
                              "likelihood")
         h = msg["fn"].h
         msg["fn"] = LearnedLikelihood(h, self._log_ratio).expand(msg["fn"].batch_shape)
+
+
+def _detached(value):
+    if isinstance(value, torch.Tensor):
+        return value.detach()
+    if isinstance(value, list | tuple):
+        return type(value)(_detached(v) for v in value)
+    return value
+
+
+def _constants(bound):
+    """A bound network whose arranged weights are plain constants: a weight that needed no
+    copy (a transpose already contiguous) is still a view of the caller's parameter, which
+    would put the caller's parameters in every graph of a planner's steps."""
+    for name, value in vars(bound).items():
+        setattr(bound, name, _detached(value))
+    return bound

@@ -5,7 +5,9 @@ Position priors (x ∈ R³, F_S):
 * :class:`OccupancyPrior` — the paper's eq. 4, p(x | o=1, P) ∝ p(o=1 | x, P) U(x): the occupancy
   network's probability that x lies inside an object, times a uniform over the workspace. Its
   ``sample`` is exact rejection sampling (uniform proposals accepted with probability
-  σ(logit) ≤ 1), so round-0 samples need no Markov chain.
+  σ(logit) ≤ 1), so round-0 samples need no Markov chain. On a nearly empty view whose
+  rejection budget runs out, the missing draws are resampled from the proposals by their
+  weights σ(logit) and a :class:`PriorSamplingWarning` says how many are approximate.
 * :func:`uniform_position` — U(workspace), the uninformed alternative.
 * :class:`GridProposal` — not a prior but a proposal close to :class:`OccupancyPrior` with an
   exact density: piecewise constant on a grid of cells, each weighted by the occupancy
@@ -25,6 +27,7 @@ Orientation priors (q ∈ S³ scalar-last, or u ∈ S¹ for top-down grasps):
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from pyro.distributions import Uniform, constraints
@@ -33,9 +36,9 @@ from pyro.distributions.torch_distribution import TorchDistribution
 from models.sphere import UniformSphere, VonMisesFisher
 from sbi_grasp.geometry import TOP_DOWN, Workspace, matrix_to_quat
 
-__all__ = ["OccupancyPrior", "GridProposal", "uniform_position", "uniform_orientation",
-           "top_down_orientation", "TopDownApproach", "top_down_approach", "UniformSphere",
-           "VonMisesFisher"]
+__all__ = ["OccupancyPrior", "PriorSamplingWarning", "GridProposal", "uniform_position",
+           "uniform_orientation", "top_down_orientation", "TopDownApproach",
+           "top_down_approach", "UniformSphere", "VonMisesFisher"]
 
 
 #: Uniform proposals allowed however few samples are asked for (a scene whose objects fill
@@ -44,6 +47,15 @@ _MIN_PROPOSAL_BUDGET = 4_000_000
 _MAX_CHUNK = 1 << 18
 #: Proposals per network call: the decoder's activations then stay in cache (BENCHMARKS.md).
 _EVAL_CHUNK = 8192
+#: Proposals kept for the sampler's fallback: logits within this of the largest seen (a weight
+#: below e^-30 of the largest adds nothing to a resampling), and the occupancy probability
+#: below which nothing counts as occupied.
+_POOL_LOGITS = 30.0
+_EMPTY_PROBABILITY = 1e-6
+
+
+class PriorSamplingWarning(RuntimeWarning):
+    """Some occupancy-prior draws are approximate (resampled; the rejection budget ran out)."""
 
 
 class OccupancyPrior(TorchDistribution):
@@ -93,24 +105,33 @@ class OccupancyPrior(TorchDistribution):
         shape = torch.Size(sample_shape) + self.batch_shape
         n = max(1, shape.numel())
         size = self.workspace.size
+        device = torch.get_default_device()
         accepted = []
         total = 0
         proposals = 0
         chunk = max(256, 32 * n)
         budget = max(self.max_proposals * n, _MIN_PROPOSAL_BUDGET)
+        # The proposals within _POOL_LOGITS of the largest logit seen, kept for the fallback.
+        pool_x, pool_logits, top = [], [], -math.inf
         while total < n:
             if proposals > budget:
-                raise RuntimeError(
-                    f"occupancy prior: {total} of {n} samples accepted after {proposals} "
-                    "uniform proposals; the occupancy network sees almost nothing occupied "
-                    "(is the point cloud empty or the network untrained?)")
-            x = torch.rand(chunk, 3) * size
+                return self._fallback(accepted, total, n, proposals, pool_x, pool_logits,
+                                      shape)
+            x = torch.rand(chunk, 3, device=device) * size
             logits = torch.cat([self.logit_fn(x[i:i + _EVAL_CHUNK])
                                 for i in range(0, chunk, _EVAL_CHUNK)])
-            keep = torch.rand(chunk) < torch.sigmoid(logits)
+            keep = torch.rand(chunk, device=device) < torch.sigmoid(logits)
             accepted.append(x[keep])
             total += int(keep.sum())
             proposals += chunk
+            top = max(top, float(logits.max()))
+            near = logits > top - _POOL_LOGITS
+            pool_x.append(x[near])
+            pool_logits.append(logits[near])
+            if sum(len(p) for p in pool_logits) > _MAX_CHUNK:
+                px, pl = torch.cat(pool_x), torch.cat(pool_logits)
+                near = pl > top - _POOL_LOGITS
+                pool_x, pool_logits = [px[near]], [pl[near]]
             # Size the next batch from the acceptance rate so far (20 % spare): one more pass
             # in most cases, without evaluating the network on many unneeded proposals.
             # Nothing accepted yet (a nearly empty scene): grow the batch geometrically.
@@ -120,6 +141,31 @@ class OccupancyPrior(TorchDistribution):
                 rate = total / proposals
                 chunk = int(min(max(256, 1.2 * (n - total) / rate), _MAX_CHUNK))
         return torch.cat(accepted)[:n].reshape(shape + (3,))
+
+    def _fallback(self, accepted, total, n, proposals, pool_x, pool_logits, shape):
+        """The budget is spent: the missing draws are resampled from the proposals seen.
+
+        The uniform proposals weighted by σ(f) are importance samples of this prior, so
+        resampling them (with replacement, by those weights) gives approximate draws: the
+        accepted draws stay exact, the others are reported with a warning.
+        """
+        px, pl = torch.cat(pool_x), torch.cat(pool_logits)
+        w = torch.sigmoid(pl.double())
+        if float(w.max()) < _EMPTY_PROBABILITY:
+            raise RuntimeError(
+                f"occupancy prior: {total} of {n} samples accepted after {proposals} uniform "
+                f"proposals, the largest occupancy probability seen {float(w.max()):.2g}: the "
+                "occupancy network sees nothing occupied (is the point cloud empty or the "
+                "network untrained?)")
+        ess = float(w.sum() ** 2 / (w * w).sum())
+        idx = torch.multinomial(w, n - total, replacement=True)
+        warnings.warn(
+            f"occupancy prior: {total} of {n} samples accepted after {proposals} uniform "
+            f"proposals (a nearly empty view); the other {n - total} are resampled from the "
+            f"proposals by their occupancy probability (effective sample size {ess:.0f}), "
+            "approximate draws of the prior", PriorSamplingWarning, stacklevel=3)
+        out = torch.cat([*accepted, px[idx]])
+        return out[torch.randperm(n, device=out.device)].reshape(shape + (3,))
 
 
 class GridProposal:

@@ -132,7 +132,7 @@ class UniformSphere(dist.TorchDistribution):
         """``value: (*, dim)`` → ``(*)`` the constant ``-log |S^{dim-1}|``."""
         if self._validate_args:
             self._validate_sample(value)
-        shape = torch.broadcast_shapes(value.shape[:-1], self.batch_shape)
+        shape = _broadcast(value.shape[:-1], self.batch_shape)
         return torch.full(shape, -self._log_area, dtype=value.dtype, device=value.device)
 
     @property
@@ -163,7 +163,7 @@ class VonMisesFisher(dist.TorchDistribution):
             raise ValueError("mu must have shape (*batch, d) with d >= 2, got a scalar")
         _check_dim(mu.shape[-1])
         kappa = torch.as_tensor(kappa, dtype=mu.dtype, device=mu.device)
-        batch_shape = torch.broadcast_shapes(mu.shape[:-1], kappa.shape)
+        batch_shape = _broadcast(mu.shape[:-1], kappa.shape)
         self.mu = mu.expand(*batch_shape, mu.shape[-1])
         self.kappa = kappa.expand(batch_shape)
         super().__init__(batch_shape, mu.shape[-1:], validate_args=validate_args)
@@ -248,3 +248,8 @@ class VonMisesFisher(dist.TorchDistribution):
         safe = nu2 > 1e-12
         reflected = x - 2 * u * (u * x).sum(-1, keepdim=True) / torch.where(safe, nu2, 1.0)
         return torch.where(safe, reflected, x)
+
+
+def _broadcast(*shapes) -> torch.Size:
+    # numpy's rule, the same as torch.broadcast_shapes, whose first call imports sympy (~1 s).
+    return torch.Size(np.broadcast_shapes(*(tuple(s) for s in shapes)))

@@ -21,12 +21,35 @@ def _one_line(err: BaseException) -> str:
     return message
 
 
+def _import_pybullet_quietly() -> None:
+    """Import pybullet with file descriptor 2 on the null device: its C module prints its build
+    time on stderr when imported, a line that reads like an error and is none."""
+    import os
+    import sys
+
+    if "pybullet" in sys.modules:
+        return
+    sys.stderr.flush()
+    saved = os.dup(2)
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 2)
+        import pybullet  # noqa: F401
+    except ImportError:
+        pass  # the command that needs it reports it
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(null)
+
+
 class _Commands(click.Group):
     """A command group whose every command's error ends the process with one line on stderr,
     ``Error: <problem>``, and exit status 1; ``--debug`` (or ``SBI_GRASP_DEBUG=1``) lets the
     exception and its traceback through instead."""
 
     def invoke(self, ctx: click.Context):
+        _import_pybullet_quietly()
         try:
             return super().invoke(ctx)
         except (click.ClickException, click.exceptions.Exit, click.Abort):
@@ -52,9 +75,22 @@ def _set_debug(ctx: click.Context, _param: click.Parameter, value: bool) -> None
               help="torch threads of this process: the MAP's prior draws and ranking use "
                    "them (its refinement steps always run on one), as do HMC and training; "
                    "more threads than free cores oversubscribe a busy machine")
-def main(threads: int) -> None:
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True,
+              envvar="SBI_GRASP_DEVICE",
+              help="where train, plan, evaluate and calibrate keep networks, planes, "
+                   "candidates and chains (the simulator stays on the CPU); cuda needs a GPU")
+def main(threads: int, device: str) -> None:
     """Grasp planning by simulation-based Bayesian inference."""
+    import os
+
     import torch
+
+    if device == "cuda" and not torch.cuda.is_available():
+        raise click.UsageError("--device cuda: CUDA is not available on this machine")
+    # Commands read it from the context; worker processes and load_trained's default from
+    # the environment.
+    click.get_current_context().ensure_object(dict)["device"] = device
+    os.environ["SBI_GRASP_DEVICE"] = device
 
     torch.set_num_threads(threads)
 
@@ -192,12 +228,13 @@ def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address,
         overrides["workers"] = workers
     if ray_address is not None:
         overrides["ray_address"] = ray_address
-    result = run_snre(rounds=rounds, preset=preset, run_dir=run_dir, **overrides)
+    result = run_snre(rounds=rounds, preset=preset, run_dir=run_dir,
+                      device=click.get_current_context().obj["device"], **overrides)
     for name, gsr in result.table_ii.items():
         click.echo(f"GSR of {name:>8}: {gsr:6.2f} %")
-    if rounds == 0:
-        click.echo("no SNRE round: the run holds the occupancy network, and plans with the "
-                   "prior p_0; rerun with --rounds N to add ratio rounds")
+    if not any(Path(result.run_dir).glob("round-*/ratio.pt")):
+        click.echo("no SNRE round trained: the run holds the occupancy network alone and plans "
+                   "with the prior p_0; rerun with --rounds N to add ratio rounds")
     click.echo(f"run written to {result.run_dir}")
 
 
@@ -273,13 +310,13 @@ def plan(points_file, depth_file, intrinsics, camera_pose, model_dir, samples, o
         if intrinsics is not None or camera_pose is not None:
             raise click.UsageError("--intrinsics and --camera-pose go with --depth")
         points = prepare_cloud(read_cloud(points_file), rng)
-    trained = load_trained(model_dir)
+    trained = load_trained(model_dir, device=click.get_current_context().obj["device"])
     t0 = time.perf_counter()
     post = trained.posterior(points)
     res = post.map(seed=seed, return_all=True)
     t_map = time.perf_counter() - t0
     table = Workspace().table_height
-    ranked, log_probs = res["grasps"], res["log_probs"]
+    ranked, log_probs = res["grasps"].cpu(), res["log_probs"].cpu()
     above = ranked[:, 2] >= table
     if not bool(above.any()):
         raise click.ClickException(f"every refined MAP candidate lies below the table top "
@@ -295,7 +332,7 @@ def plan(points_file, depth_file, intrinsics, camera_pose, model_dir, samples, o
         sites = post.sample(draws, num_chains=chains, warmup_steps=60, seed=seed)
         from inference.posterior import sites_to_grasps
 
-        drawn = sites_to_grasps(sites["x"], sites["q"])[:samples].numpy()
+        drawn = sites_to_grasps(sites["x"], sites["q"])[:samples].cpu().numpy()
         keep = drawn[:, 2] >= table
         arrays["samples"] = drawn[keep]
         below = int((~keep).sum())
@@ -309,8 +346,8 @@ def plan(points_file, depth_file, intrinsics, camera_pose, model_dir, samples, o
         click.echo(f"written to {out}")
 
 
-_PLANNERS = ("map6", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0", "heuristic",
-             "oracle")
+_PLANNERS = ("map6", "map6-ref", "map6-topdown", "map4", "sample6", "best-uniform", "best-p0",
+             "heuristic", "oracle")
 
 
 def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None,
@@ -349,6 +386,10 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
     t = load_trained(model_dir, model="packed_6dof")
     if name == "map6":
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
+    if name == "map6-ref":  # the paper's settings: exact p_0 candidates, 100 steps
+        return MapPlanner(t.occupancy, t.ratios, t.model, proposal="prior", num_steps=100,
+                          patience=None, lr=0.01, trace_free=False,
+                          name="MAP 6-DoF (paper settings)")
     if name == "sample6":
         return PosteriorSamplePlanner(t.occupancy, t.ratios, t.model,
                                       name="posterior sample 6-DoF")
@@ -357,10 +398,12 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
                                  name=f"best of {proposal} (6-DoF posterior)")
 
 
-#: The model folder option each planner reads (``None``: needs no model).
-_MODEL_OPTION = {"map6": "--model-dir", "sample6": "--model-dir", "best-uniform": "--model-dir",
-                 "best-p0": "--model-dir", "map6-topdown": "--model-dir-topdown",
-                 "map4": "--model-dir-4dof", "heuristic": None, "oracle": None}
+#: The model folder option each planner reads (``None``: needs no model; a planner not listed
+#: reads ``--model-dir``).
+_MODEL_OPTION = {"map6": "--model-dir", "map6-ref": "--model-dir", "sample6": "--model-dir",
+                 "best-uniform": "--model-dir", "best-p0": "--model-dir",
+                 "map6-topdown": "--model-dir-topdown", "map4": "--model-dir-4dof",
+                 "heuristic": None, "oracle": None}
 
 
 class _ReachPerRound:
@@ -435,7 +478,7 @@ def _evaluation_variants(planners, collision_check: bool, require_reachability: 
 
 def _check_model_options(planners, model_dirs: dict) -> None:
     """Refuse a model folder that no requested planner reads (it would be silently ignored)."""
-    used = {_MODEL_OPTION[p] for p in planners}
+    used = {_MODEL_OPTION.get(p, "--model-dir") for p in planners}
     for option, path in model_dirs.items():
         if path is not None and option not in used:
             readers = sorted(p for p, o in _MODEL_OPTION.items() if o == option)
@@ -477,8 +520,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 @click.option("--placement-attempts", type=click.IntRange(min=1), default=12, show_default=True,
               help="placement budget of a packed scene (VGN: 12)")
 @click.option("--model-dir", type=click.Path(file_okay=False, path_type=Path), default=None,
-              help="run directory or model folder of the 6-DoF planners map6, sample6, "
-                   "best-uniform, best-p0 (default: the shipped packed_6dof)")
+              help="run directory or model folder of the 6-DoF planners map6, map6-ref, "
+                   "sample6, best-uniform, best-p0 (default: the shipped packed_6dof)")
 @click.option("--model-dir-topdown", type=click.Path(file_okay=False, path_type=Path),
               default=None,
               help="run directory or model folder of map6-topdown (default: the shipped "
@@ -506,7 +549,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, scenario, 
              model_dir_4dof, oracle_candidates, require_reachability, collision_check, workers,
              out) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
-    planner, and planning time. Resumable with --out."""
+    planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
     from sbi_grasp.evaluation import run_evaluation as run
     from sbi_grasp.sim.gripper import panda_hand
@@ -573,11 +616,11 @@ def report(run_dir, out, scene_index, seed) -> None:
                    "(default 800 for p0, 60 for later rounds)")
 @click.option("--samples", "m_samples", type=click.IntRange(min=2), default=64,
               show_default=True, help="posterior samples per scene and variant")
-@click.option("--chains", "num_chains", type=click.IntRange(min=1), default=32,
+@click.option("--chains", "num_chains", type=click.IntRange(min=1), default=16,
               show_default=True)
-@click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=50,
+@click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=30,
               show_default=True)
-@click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=6,
+@click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=4,
               show_default=True)
 @click.option("--members/--no-members", default=True, show_default=True,
               help="also score every ensemble member alone")

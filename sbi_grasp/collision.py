@@ -42,6 +42,8 @@ __all__ = ["hand_boxes", "cloud_collisions", "swept_points", "occupancy_collisio
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
 OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
+#: Defaults of the occupancy term: probability threshold, inset (m) and occupied points.
+OCCUPANCY_THRESHOLD, OCCUPANCY_INSET, OCCUPANCY_POINTS = 0.5, 0.0, 2
 #: Points of a batch of grasps × cloud handled at once (memory of the TCP-frame transform).
 _CHUNK = 2_000_000
 
@@ -72,11 +74,7 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
     Returns:
         ``(N,)`` bool, True where a collision is predicted.
     """
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
-        raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
-    h = np.asarray(grasps, dtype=np.float64)
-    check_grasps(h)
+    P, h = _check_cloud_and_grasps(points, grasps)
     B = _check_boxes(boxes)
     if not pregrasp_distance >= 0:
         raise ValueError(f"pregrasp_distance must be non-negative, got {pregrasp_distance}")
@@ -100,6 +98,15 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
     return hits
 
 
+def _check_cloud_and_grasps(points: Any, grasps: Any) -> tuple[np.ndarray, np.ndarray]:
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
+        raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
+    h = np.asarray(grasps, dtype=np.float64)
+    check_grasps(h)
+    return P, h
+
+
 def _check_boxes(boxes: np.ndarray | None) -> np.ndarray:
     B = hand_boxes() if boxes is None else np.asarray(boxes, dtype=np.float64)
     if B.ndim != 3 or B.shape[1:] != (2, 3) or not (B[:, 1] >= B[:, 0]).all():
@@ -108,20 +115,25 @@ def _check_boxes(boxes: np.ndarray | None) -> np.ndarray:
 
 
 def swept_points(boxes: np.ndarray | None = None, *, pregrasp_distance: float = 0.05,
-                 spacing: float = 0.01) -> np.ndarray:
+                 spacing: float = 0.01, inset: float = 0.0) -> np.ndarray:
     """A grid of points ``(Q, 3)`` filling the hand's swept boxes, in the TCP frame.
 
-    Each box ``[l, u]`` swept to ``[l_x, u_x] × [l_y, u_y] × [l_z - d, u_z]`` holds a grid with
-    at most ``spacing`` between neighbours along each axis, faces included.
+    Each box ``[l, u]`` swept to ``[l_x, u_x] × [l_y, u_y] × [l_z - d, u_z]`` and shrunk by
+    ``inset`` on every side (not below zero width) holds a grid with at most ``spacing`` between
+    neighbours along each axis, faces included.
     """
     B = _check_boxes(boxes)
     if not (np.isfinite(spacing) and spacing > 0):
         raise ValueError(f"spacing must be positive, got {spacing}")
     if not pregrasp_distance >= 0:
         raise ValueError(f"pregrasp_distance must be non-negative, got {pregrasp_distance}")
+    if not (np.isfinite(inset) and inset >= 0):
+        raise ValueError(f"inset must be non-negative, got {inset}")
     out = []
     for lo, hi in B:
         lo = lo - [0.0, 0.0, pregrasp_distance]
+        mid = (lo + hi) / 2
+        lo, hi = np.minimum(lo + inset, mid), np.maximum(hi - inset, mid)
         axes = [np.linspace(a, b, max(2, int(np.ceil((b - a) / spacing)) + 1))
                 for a, b in zip(lo, hi, strict=True)]
         out.append(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
@@ -130,7 +142,9 @@ def swept_points(boxes: np.ndarray | None = None, *, pregrasp_distance: float = 
 
 def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
                          boxes: np.ndarray | None = None, *, pregrasp_distance: float = 0.05,
-                         spacing: float = 0.01, threshold: float = 0.5, min_points: int = 2,
+                         spacing: float = 0.01, inset: float = OCCUPANCY_INSET,
+                         threshold: float = OCCUPANCY_THRESHOLD,
+                         min_points: int = OCCUPANCY_POINTS,
                          table_height: float = TABLE_HEIGHT) -> np.ndarray:
     """Which grasps' approach would hit the occupancy network's completed shapes (module notes).
 
@@ -140,7 +154,9 @@ def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
         grasps: ``(N, 7)`` grasps ``(x, q)`` in F_S.
         boxes: the hand's boxes in the TCP frame (default: :func:`hand_boxes`).
         pregrasp_distance: length of the approach.
-        spacing: grid spacing of the swept points (:func:`swept_points`).
+        spacing, inset: grid spacing of the swept points and how far inside the swept boxes
+            they stay (:func:`swept_points`; an inset keeps the fuzzy edge of a completed
+            shape that the finger pads touch when they straddle an object from counting).
         threshold: occupancy probability from which a point counts as occupied.
         min_points: occupied swept points that make a collision.
         table_height: swept points at or below the table top are left to the table test.
@@ -148,11 +164,7 @@ def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
     Returns:
         ``(N,)`` bool, True where a collision is predicted.
     """
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 2 or P.shape[1] != 3 or not np.isfinite(P).all():
-        raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
-    h = np.asarray(grasps, dtype=np.float64)
-    check_grasps(h)
+    P, h = _check_cloud_and_grasps(points, grasps)
     if not callable(occupancy):
         raise TypeError(f"occupancy must be a callable (cloud, queries) -> probabilities, got "
                         f"{type(occupancy).__name__}")
@@ -160,7 +172,8 @@ def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
         raise ValueError(f"threshold must be in (0, 1), got {threshold}")
     if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
         raise ValueError(f"min_points must be a positive int, got {min_points!r}")
-    local = swept_points(boxes, pregrasp_distance=pregrasp_distance, spacing=spacing)
+    local = swept_points(boxes, pregrasp_distance=pregrasp_distance, spacing=spacing,
+                         inset=inset)
     q = h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True)
     R = quat_to_matrix(q)
     world = np.einsum("nij,qj->nqi", R, local) + h[:, None, :3]  # (N, Q, 3)
@@ -191,8 +204,8 @@ class CollisionCheckedPlanner:
             planner's ``occupancy_probability`` method when it has one (the planners of
             :mod:`inference.planner` built on a trained run do); ``False`` checks the cloud
             only.
-        occupancy_threshold, occupancy_points, spacing: ``threshold``, ``min_points`` and
-            ``spacing`` of :func:`occupancy_collisions`.
+        occupancy_threshold, occupancy_points, occupancy_inset, spacing: ``threshold``,
+            ``min_points``, ``inset`` and ``spacing`` of :func:`occupancy_collisions`.
 
     Attributes:
         last: of the last plan, ``collides`` (bool per candidate, in the planner's order),
@@ -202,7 +215,8 @@ class CollisionCheckedPlanner:
 
     def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
                  occupancy: OccupancyQuery | bool | None = None,
-                 occupancy_threshold: float = 0.5, occupancy_points: int = 2,
+                 occupancy_threshold: float = OCCUPANCY_THRESHOLD,
+                 occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
                  spacing: float = 0.01) -> None:
         self.planner = planner
         self.boxes = hand_boxes(urdf)
@@ -220,6 +234,7 @@ class CollisionCheckedPlanner:
         self.occupancy = occupancy or None
         self.occupancy_threshold = occupancy_threshold
         self.occupancy_points = occupancy_points
+        self.occupancy_inset = occupancy_inset
         self.spacing = spacing
         check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
@@ -234,7 +249,8 @@ class CollisionCheckedPlanner:
         if self.occupancy is not None:
             occupied = occupancy_collisions(
                 self.occupancy, points, grasps, self.boxes, spacing=self.spacing,
-                threshold=self.occupancy_threshold, min_points=self.occupancy_points)
+                inset=self.occupancy_inset, threshold=self.occupancy_threshold,
+                min_points=self.occupancy_points)
         hits = cloud if occupied is None else cloud | occupied
         order = np.concatenate([np.flatnonzero(~hits), np.flatnonzero(hits)])
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied,

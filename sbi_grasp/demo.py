@@ -22,7 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_demo", "draw_grasps", "write_view", "check_display", "DisplayError"]
+__all__ = ["run_demo", "scene_figure", "draw_grasps", "write_view", "check_display",
+           "DisplayError"]
 
 
 class DisplayError(RuntimeError):
@@ -140,6 +141,60 @@ def draw_grasps(ax, grasps: np.ndarray, colors, linewidth: float = 2.0) -> None:
             ax.plot(seg[:, 0], seg[:, 1], seg[:, 2], color=c, linewidth=linewidth)
 
 
+def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps: np.ndarray,
+                 success: np.ndarray, planner_name: str, n_objects: int,
+                 samples: np.ndarray | None = None):
+    """The demo's picture: camera image, cloud with grasps as grippers, noisy depth image.
+
+    Args:
+        rgb: ``(H, W, 3)`` colour image.
+        points: ``(N, 3)`` cloud in F_S, metres.
+        depth: ``(H, W)`` depth image in metres (0 = no reading).
+        grasps: ``(K, 7)`` executed grasps; ``success: (K,)`` their outcomes.
+        planner_name: shown in the middle panel's title.
+        n_objects: objects in the scene.
+        samples: optional ``(M, 7)`` posterior samples (positions shown, 8 as grippers).
+
+    Returns:
+        The matplotlib figure (the caller saves and closes it).
+    """
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    fig = plt.figure(figsize=(15, 5.6))
+    fig.subplots_adjust(left=0.01, right=0.95, bottom=0.04, top=0.86, wspace=0.08)
+    ax0 = fig.add_subplot(1, 3, 1)
+    ax0.imshow(rgb)
+    ax0.set_title(f"camera image: {n_objects} objects")
+    ax0.axis("off")
+    ax1 = fig.add_subplot(1, 3, 2, projection="3d")
+    ax1.scatter(points[:, 0], points[:, 1], points[:, 2], s=1, c=points[:, 2], cmap="viridis")
+    handles = [Line2D([], [], color="tab:green", linewidth=2.5, label="grasp executed: lifted"),
+               Line2D([], [], color="tab:red", linewidth=2.5, label="grasp executed: failed"),
+               Line2D([], [], color="tab:olive", marker=".", linestyle="none", markersize=6,
+                      label="observed cloud (coloured by height)")]
+    if samples is not None and len(samples):
+        ax1.scatter(samples[:, 0], samples[:, 1], samples[:, 2], s=6, c="tab:orange")
+        shown = min(8, len(samples))
+        draw_grasps(ax1, samples[:shown], ["tab:orange"] * shown, linewidth=0.8)
+        handles += [Line2D([], [], color="tab:orange", marker="o", linestyle="none",
+                           markersize=3, label=f"posterior samples: positions ({len(samples)})"),
+                    Line2D([], [], color="tab:orange", linewidth=0.8,
+                           label=f"posterior samples: {shown} as grippers")]
+    colors = ["tab:green" if s else "tab:red" for s in success]
+    draw_grasps(ax1, grasps, colors, linewidth=2.5)
+    ax1.set(xlim=(0, 0.3), ylim=(0, 0.3), zlim=(0, 0.3), xlabel="x [m]", ylabel="y [m]",
+            zlabel="z [m]")
+    ax1.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.8)
+    ax1.set_title(f"point cloud and grasps\n{planner_name}", pad=14)
+    ax2 = fig.add_subplot(1, 3, 3)
+    im = ax2.imshow(np.where(depth > 0, depth, np.nan), cmap="magma")
+    fig.colorbar(im, ax=ax2, label="depth [m]", fraction=0.046, pad=0.02)
+    ax2.set_title("noisy depth image")
+    ax2.axis("off")
+    return fig
+
+
 def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui: bool = False,
              n_objects: int = 5, planner: Callable | None = None, max_grasps: int = 5,
              planner_name: str = "top-down heuristic",
@@ -200,39 +255,8 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
     finally:
         world.close()
 
-    from matplotlib.lines import Line2D
-
-    fig = plt.figure(figsize=(15, 5.6))
-    fig.subplots_adjust(left=0.01, right=0.95, bottom=0.04, top=0.86, wspace=0.08)
-    ax0 = fig.add_subplot(1, 3, 1)
-    ax0.imshow(rgb)
-    ax0.set_title(f"camera image: {scene.latent.n_objects} objects")
-    ax0.axis("off")
-    ax1 = fig.add_subplot(1, 3, 2, projection="3d")
-    ax1.scatter(points[:, 0], points[:, 1], points[:, 2], s=1, c=points[:, 2], cmap="viridis")
-    handles = [Line2D([], [], color="tab:green", linewidth=2.5, label="grasp executed: lifted"),
-               Line2D([], [], color="tab:red", linewidth=2.5, label="grasp executed: failed"),
-               Line2D([], [], color="tab:olive", marker=".", linestyle="none", markersize=6,
-                      label="observed cloud (coloured by height)")]
-    if samples is not None and len(samples):
-        ax1.scatter(samples[:, 0], samples[:, 1], samples[:, 2], s=6, c="tab:orange")
-        shown = min(8, len(samples))
-        draw_grasps(ax1, samples[:shown], ["tab:orange"] * shown, linewidth=0.8)
-        handles += [Line2D([], [], color="tab:orange", marker="o", linestyle="none",
-                           markersize=3, label=f"posterior samples: positions ({len(samples)})"),
-                    Line2D([], [], color="tab:orange", linewidth=0.8,
-                           label=f"posterior samples: {shown} as grippers")]
-    colors = ["tab:green" if s else "tab:red" for s in outcomes.success]
-    draw_grasps(ax1, grasps, colors, linewidth=2.5)
-    ax1.set(xlim=(0, 0.3), ylim=(0, 0.3), zlim=(0, 0.3), xlabel="x [m]", ylabel="y [m]",
-            zlabel="z [m]")
-    ax1.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.8)
-    ax1.set_title(f"point cloud and grasps\n{planner_name}", pad=14)
-    ax2 = fig.add_subplot(1, 3, 3)
-    im = ax2.imshow(np.where(depth > 0, depth, np.nan), cmap="magma")
-    fig.colorbar(im, ax=ax2, label="depth [m]", fraction=0.046, pad=0.02)
-    ax2.set_title("noisy depth image")
-    ax2.axis("off")
+    fig = scene_figure(rgb, points, depth, grasps, outcomes.success, planner_name,
+                       scene.latent.n_objects, samples)
     path = out / "scene.png"
     tmp = path.with_name("scene.tmp.png")
     fig.savefig(tmp, dpi=110)

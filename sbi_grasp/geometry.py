@@ -38,6 +38,7 @@ __all__ = [
     "quat_from_axis_angle",
     "quat_angle",
     "random_quat",
+    "random_grasps",
     "pose_matrix",
     "pose_inverse",
     "transform_points",
@@ -193,6 +194,20 @@ def random_quat(n: int, rng: np.random.Generator) -> np.ndarray:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def random_grasps(n: int, rng: np.random.Generator, dof: int = 6, low: float = 0.0,
+                  high: float = WORKSPACE_SIZE) -> np.ndarray:
+    """``n`` grasps with positions uniform in ``[low, high]^3`` and uniform orientations: 6-DoF
+    ``(x, q)`` with ``q`` on S³ → ``(n, 7)``, or 4-DoF ``(x, u)`` with the yaw vector
+    ``u = (cos θ, sin θ)`` on S¹ → ``(n, 5)``. Positions are drawn first, then orientations."""
+    if dof not in (4, 6):
+        raise ValueError(f"dof must be 4 or 6, got {dof!r}")
+    x = rng.uniform(low, high, (n, 3))
+    if dof == 6:
+        return np.concatenate([x, random_quat(n, rng)], -1)
+    theta = rng.uniform(0, 2 * np.pi, n)
+    return np.concatenate([x, np.stack([np.cos(theta), np.sin(theta)], -1)], -1)
+
+
 def pose_matrix(position, quat) -> np.ndarray:
     """4 x 4 pose from a translation ``(3,)`` and a scalar-last quaternion ``(4,)``."""
     T = np.eye(4)
@@ -220,10 +235,13 @@ def transform_points(T, p):
 
 def check_grasps(h, workspace: Workspace | None = None, *, atol: float = 1e-3,
                  name: str = "grasps") -> None:
-    """Validate grasps ``h: (N, 7)``; raise ``ValueError`` naming the problem.
+    """Validate 6-DoF grasps ``h: (N, 7)`` as the simulator and the arm take them (NumPy or
+    torch); raise ``ValueError`` naming the problem.
 
     Checks the shape, finiteness, quaternion norms (within ``atol`` of 1; zero is refused) and,
-    when ``workspace`` is given, that every position lies inside it.
+    when ``workspace`` is given, that every position lies inside it. The ratio network's inputs,
+    6-DoF or 4-DoF tensors of any leading shape, are checked by
+    :func:`sbi_grasp.nets.ratio.check_ratio_grasps`.
     """
     a = h.detach().cpu().numpy() if isinstance(h, torch.Tensor) else np.asarray(h)
     if a.ndim != 2 or a.shape[-1] != 7:

@@ -27,7 +27,6 @@ import numpy as np
 
 from sbi_grasp.data.proposals import Proposal, proposal_from_name
 from sbi_grasp.data.shards import read_shard, shard_is_valid, shard_path, write_shard
-from sbi_grasp.perception import EmptyCloudError
 
 __all__ = ["SimulationConfig", "SceneSimulator", "scene_rng", "simulate", "load_dataset",
            "check_objects", "DatasetMismatchError"]
@@ -142,7 +141,7 @@ class SceneSimulator:
 
     def simulate_scene(self, index: int) -> dict[str, Any]:
         """Simulate scene ``index`` of the dataset; one record of the shard schema."""
-        from sbi_grasp.perception import occupancy_samples
+        from sbi_grasp.perception import EmptyCloudError, occupancy_samples
 
         cfg = self.config
         for attempt in range(_MAX_SCENE_RETRIES):
@@ -190,6 +189,11 @@ def check_objects(config: SimulationConfig) -> None:
 
     for spec in object_set(config.objects, split=config.split).objects:
         spec.load_collision_parts()
+
+
+def _short_name(root: Path) -> str:
+    """The folder and its parent, ``parent/name`` (just ``name`` when there is no parent)."""
+    return "/".join(part for part in (root.parent.name, root.name) if part)
 
 
 def _holds_shards(root: Path) -> bool:
@@ -263,7 +267,7 @@ def simulate(config: SimulationConfig, out: str | Path, *, proposal: Proposal | 
         todo = [k for k in range(config.num_shards) if not shard_is_valid(shard_path(root, k))]
         done_scenes = config.scenes - sum(len(config.shard_scenes(k)) for k in todo)
         with tqdm(total=config.scenes, initial=done_scenes, unit="scene", disable=not progress,
-                  desc=f"simulate {out}") as bar:
+                  desc=f"simulate {_short_name(root)}") as bar:
             for k in executor.run_shards(config, proposal, todo, root):
                 bar.update(len(config.shard_scenes(k)))
     except BaseException:

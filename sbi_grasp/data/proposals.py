@@ -50,23 +50,23 @@ class UniformProposal:
         self.workspace = workspace or Workspace()
 
     def sample(self, points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        x = uniform_positions(n, rng, self.workspace)
-        return np.concatenate([x, random_quat(n, rng)], -1)
+        x = uniform_positions(n, rng, self.workspace)  # positions first, then orientations
+        return np.concatenate([x, self.orientations(n, rng)], -1)
+
+    def orientations(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``(n, 4)`` scalar-last unit quaternions, uniform on S³."""
+        return random_quat(n, rng)
 
 
-class TopDownProposal:
+class TopDownProposal(UniformProposal):
     """x uniform in the workspace above the table, top-down approach with a uniform yaw (4-DoF)."""
 
     name = "topdown"
 
-    def __init__(self, workspace: Workspace | None = None) -> None:
-        self.workspace = workspace or Workspace()
-
-    def sample(self, points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-        x = uniform_positions(n, rng, self.workspace)
+    def orientations(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``(n, 4)`` top-down hand orientations turned by a yaw uniform on [0, 2π)."""
         th = rng.uniform(0, 2 * np.pi, n)
-        q = yaw_to_quat(np.stack([np.cos(th), np.sin(th)], -1))
-        return np.concatenate([x, q], -1)
+        return yaw_to_quat(np.stack([np.cos(th), np.sin(th)], -1))
 
 
 def proposal_from_name(name: str) -> Proposal:

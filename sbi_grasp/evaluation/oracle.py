@@ -11,11 +11,14 @@ Candidates, in the order they are tried:
 
 1. the top-down heuristic's grasps (:func:`sbi_grasp.heuristic.top_down_candidates`, one per
    cluster, tallest first);
-2. for every cluster, top-down grasps at the centre of its top band with the fingers turned in
-   steps of 22.5° from the band's narrow axis, at three depths below the top (0.8, 2 and 3.5 cm);
-3. then random grasps on the cloud, close to the occupancy prior p_0 restricted to what the
-   camera saw: a cloud point moved 0.5–3 cm along an approach direction tilted up to 45° from
-   top-down, with a uniform turn of the fingers about it (drawn from the planner's stream).
+2. top-down grasps at the centre of each cluster's top band, the fingers turned in steps of
+   22.5° from the band's narrow axis (0°, 90°, 45°, 135°, ... first), each at three depths below
+   the top (0.8, 2 and 3.5 cm), taken from the clusters in turn; 1. and 2. fill at most 60 % of
+   the candidates;
+3. the rest are random grasps on the cloud, close to the occupancy prior p_0 restricted to what
+   the camera saw: a cloud point moved 0.5–3 cm along an approach direction tilted up to 45°
+   from top-down, with a uniform turn of the fingers about it (drawn from the planner's
+   stream).
 """
 
 from __future__ import annotations
@@ -29,6 +32,10 @@ from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, matrix_to_quat
 __all__ = ["OraclePlanner", "oracle_candidates"]
 
 _YAW_STEPS = 8
+#: Turns of the fingers (in steps of 22.5°) in the order they are tried: the most distinct first.
+_YAW_ORDER = (0, 4, 2, 6, 1, 5, 3, 7)
+#: Share of the candidates taken by the heuristic's and the top-down grid's grasps.
+_GRID_SHARE = 0.6
 _DEPTHS = (0.008, 0.02, 0.035)
 _MIN_CLEARANCE = 0.03
 _MAX_TILT = np.radians(45.0)
@@ -64,10 +71,10 @@ def oracle_candidates(points: np.ndarray, rng: np.random.Generator,
     points = np.asarray(points, dtype=float)
     if max_candidates < 1:
         raise ValueError(f"max_candidates must be positive, got {max_candidates}")
-    out = list(top_down_candidates(points))
+    out = list(top_down_candidates(points))[:max_candidates]
     clusters = [c for c in cluster_points(points) if len(c) >= 10]
     clusters.sort(key=lambda c: -c[:, 2].max())
-    grid = []
+    per_cluster = []
     for cluster in clusters:
         top = cluster[:, 2].max()
         band = cluster[cluster[:, 2] >= top - 0.01]
@@ -75,12 +82,23 @@ def oracle_candidates(points: np.ndarray, rng: np.random.Generator,
         narrow = (np.linalg.eigh(np.cov((band[:, :2] - centre).T))[1][:, 0]
                   if len(band) >= 3 else np.array([0.0, 1.0]))
         base = np.arctan2(narrow[1], narrow[0])
-        for depth in _DEPTHS:
-            z = max(top - depth, TABLE_HEIGHT + _MIN_CLEARANCE)
-            for k in range(_YAW_STEPS):
-                a = base + k * np.pi / _YAW_STEPS
-                grid.append(_top_down(centre, z, np.array([np.cos(a), np.sin(a)])))
-    out.extend(grid)
+        grasps = []
+        for k in _YAW_ORDER:
+            a = base + k * np.pi / _YAW_STEPS
+            for depth in _DEPTHS:
+                z = max(top - depth, TABLE_HEIGHT + _MIN_CLEARANCE)
+                grasps.append(_top_down(centre, z, np.array([np.cos(a), np.sin(a)])))
+        per_cluster.append(grasps)
+    # round robin over the clusters, duplicates dropped, at most _GRID_SHARE of the budget
+    budget = max(len(out), int(_GRID_SHARE * max_candidates))
+    seen = {tuple(np.round(g, 4)) for g in out}
+    for g in (g for row in zip(*per_cluster, strict=True) for g in row):
+        if len(out) >= budget:
+            break
+        key = tuple(np.round(g, 4))
+        if key not in seen:
+            seen.add(key)
+            out.append(g)
     n_random = max(0, max_candidates - len(out))
     if n_random:
         tilt = np.arccos(rng.uniform(np.cos(_MAX_TILT), 1.0, n_random))

@@ -31,11 +31,13 @@ Ensemble (eq. 11):  ``r̂ = (1/n) Σ_i r_i``, i.e. ``log r̂ = logsumexp_i(log r
 members share one frozen occupancy encoder: the planes are computed once per scene; the window
 grids and ψ, which hold no parameters, once per grasp for all members.
 
-Inference (:class:`BoundRatios`): a planner evaluates ``Σ_k log r̂_k`` of every round's ensemble
-on one scene thousands of times (MAP steps, HMC leapfrogs). Bound to the scene, the members of
-all rounds run as one network: the projected planes and the fused convolution and
-fully-connected weights are computed once, the windows are resampled once for all members, and
-the members' heads run as batched matrix products.
+One forward pass serves the estimator, the ensemble and :class:`BoundRatios`: the members run
+as one network, their windows resampled once for all of them, their two 3x3 convolutions as
+grouped convolutions (a group per plane and member) and their heads as batched matrix products;
+a single estimator is an ensemble of one. Inference (:class:`BoundRatios`): a planner evaluates
+``Σ_k log r̂_k`` of every round's ensemble on one scene thousands of times (MAP steps, HMC
+leapfrogs); bound to the scene, the projected planes and the stacked weights of all rounds'
+members are computed once.
 """
 
 from __future__ import annotations
@@ -352,7 +354,6 @@ def _psi(raw: Tensor, centre: Tensor) -> Tensor:
     return point.reshape(P, Bp, -1, L).sum(0).transpose(1, 2).reshape(Bp * L, -1)
 
 
-
 def _local_dim(cfg: RatioConfig) -> int:
     """Width of the flattened local features: ``n_planes * k3 * r_out²`` (two stride-2 convs)."""
     r_out = math.ceil(math.ceil(cfg.crop_resolution / 2) / 2)
@@ -396,11 +397,12 @@ def _grasp_inputs(cfg: RatioConfig, h3: Tensor, stacked: Tensor | None, psi: Ten
     return GraspInputs(grids, psi, grasp, tuple(h3.shape[:2]))
 
 
-# The forward pass. ``n`` members with one configuration run as one network: their weights are
-# stacked (:func:`_stack_convs`, :func:`_stack_head`), the first convolution is applied to the
-# planes (:func:`_project_planes`), and :func:`_member_logits` evaluates every member on the
-# same grasps. A single estimator is the case ``n = 1``; an ensemble stacks its members' weights
-# on every call (differentiable in them), :class:`BoundRatios` once (as constants).
+# The forward pass, written once. ``n`` members with one configuration run as one network:
+# their weights are stacked (:func:`_stack_convs`, :func:`_stack_head`), the first convolution
+# is applied to the planes (:func:`_project_planes`), and :meth:`_Fused.member_logits`
+# evaluates every member on the same grasps (:func:`_local_features`, then :func:`_head`). A
+# single estimator is the case ``n = 1``; an ensemble stacks its members' weights on every call
+# (differentiable in them), :class:`BoundRatios` once (as constants).
 
 
 class _ConvStack(NamedTuple):

@@ -10,9 +10,10 @@ Two pieces, both checked against the arm world's obstacles (the table and the *o
   trees swap roles. An edge is free when every configuration along it, sampled so that no joint
   moves more than ``resolution`` between two samples, is free. The straight segment is tried
   first. The found path is shortened by random shortcuts (replace the part between two random
-  waypoints by the direct edge when it is free). Planning is bounded by a wall-clock
-  ``timeout`` (2 s by default) and an iteration budget; running out gives
-  ``PathResult(success=False, reason="timeout")``, never a hang.
+  waypoints by the direct edge when it is free). Planning is bounded by a budget of RRT-Connect
+  iterations (``max_iterations``), so its result depends on the seed alone, not on how busy the
+  machine is; a wall-clock ``timeout`` can be added as a safety net (none by default). Running
+  out gives ``PathResult(success=False, reason="timeout")``, never a hang.
 * :func:`approach_path`: the straight approach pregrasp → grasp, T_S_TCP(s) = T_S_TCP ·
   Trans(0, 0, −s), s from ``distance`` down to 0 (the simulator's pregrasp is 5 cm back along the
   approach axis), in Cartesian steps of ``step``, with IK per waypoint started from its
@@ -151,8 +152,8 @@ def _shortcut(arm_world: ArmWorld, path: list[np.ndarray], rng: np.random.Genera
 
 
 def plan_path(arm_world: ArmWorld, q_start: np.ndarray, q_goal: np.ndarray, *, seed=0,
-              timeout: float = 2.0, resolution: float = 0.02, extend: float = 0.4,
-              max_iterations: int = 5000, shortcut_attempts: int = 60) -> PathResult:
+              timeout: float | None = None, resolution: float = 0.02, extend: float = 0.4,
+              max_iterations: int = 1000, shortcut_attempts: int = 60) -> PathResult:
     """A collision-free joint path ``q_start → q_goal`` by bounded RRT-Connect.
 
     Args:
@@ -160,18 +161,23 @@ def plan_path(arm_world: ArmWorld, q_start: np.ndarray, q_goal: np.ndarray, *, s
         q_start: ``(n,)`` start configuration.
         q_goal: ``(n,)`` goal configuration.
         seed: ``int`` or ``np.random.Generator`` for the samples and shortcuts.
-        timeout: wall-clock limit in seconds (planning and smoothing together).
+        timeout: optional wall-clock limit in seconds (planning and smoothing together);
+            ``None`` (default): the iteration budget alone bounds the search, and the result
+            is a function of the seed.
         resolution: largest joint step (rad) between two collision checks along an edge.
         extend: largest joint-space step (rad, Euclidean) of one tree extension.
-        max_iterations: bound on the RRT-Connect iterations.
+        max_iterations: the RRT-Connect iterations allowed (the search's budget).
         shortcut_attempts: random shortcut trials on the found path.
 
     Returns:
         :class:`PathResult`, ``path: (M, n)`` from start to goal on success.
     """
     t0 = time.perf_counter()
-    if not (math.isfinite(timeout) and timeout > 0):
-        raise ValueError(f"timeout must be a positive number of seconds, got {timeout}")
+    if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
+        raise ValueError(f"timeout must be a positive number of seconds or None, got {timeout}")
+    if isinstance(max_iterations, bool) or not isinstance(max_iterations, int) \
+            or max_iterations < 1:
+        raise ValueError(f"max_iterations must be a positive int, got {max_iterations!r}")
     if not (resolution > 0 and extend > 0):
         raise ValueError(f"resolution and extend must be positive, got {resolution}, {extend}")
     rng = as_generator(seed)
@@ -182,7 +188,7 @@ def plan_path(arm_world: ArmWorld, q_start: np.ndarray, q_goal: np.ndarray, *, s
             raise ValueError(f"{name} must be {arm_world.n} finite joint values, got {q}")
         if not arm_world.within_limits(q):
             raise ValueError(f"{name} {q.round(3).tolist()} is outside the joint limits")
-    deadline = t0 + timeout
+    deadline = math.inf if timeout is None else t0 + timeout
 
     def done(path: list[np.ndarray] | None, reason: str, iterations: int) -> PathResult:
         arr = None if path is None else np.stack(path)

@@ -1,4 +1,4 @@
-"""The latent variables z of a scene, their prior p(z) (eq. 17), and packed scenes.
+"""The latent variables z of a scene, their prior p(z) (eq. 17), and packed and pile scenes.
 
 One draw ``z ~ p(z)`` (paper, section IV-A), in the order the random numbers are consumed:
 

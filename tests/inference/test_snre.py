@@ -97,19 +97,18 @@ def test_p1_from_a_trained_round_succeeds_more_often_than_p0(tmp_path):
     from scipy.stats import fisher_exact
 
     from sbi_grasp.data.generate import SimulationConfig, load_dataset, simulate
+    from sbi_grasp.geometry import quat_to_matrix
 
     run = _run_dir_of_shipped(tmp_path / "run", "topdown_4dof", rounds=1)
     config = SNREConfig(**{**PRESETS["smoke"], "model": "topdown_4dof"})
     sim = SimulationConfig(scenes=4, grasps_per_scene=40, seed=11, split="test",
-                           occupancy_uniform=0, occupancy_surface=0)
+                           occupancy_uniform=8, occupancy_surface=8)
     counts = {}
     for t in (0, 1):
         out = simulate(sim, tmp_path / f"p{t}", proposal=RunProposal(run, t, config),
                        progress=False)
         data = load_dataset(out)
         # Top-down grasps: the approach axis R(q) e_z points straight down.
-        from sbi_grasp.geometry import quat_to_matrix
-
         approach = quat_to_matrix(data["grasps"].reshape(-1, 7)[:, 3:])[:, :, 2]
         np.testing.assert_allclose(approach, np.tile([0.0, 0.0, -1.0], (len(approach), 1)),
                                    atol=1e-5)
@@ -117,3 +116,30 @@ def test_p1_from_a_trained_round_succeeds_more_often_than_p0(tmp_path):
     (s0, n0), (s1, n1) = counts[0], counts[1]
     _, p_value = fisher_exact([[s1, n1 - s1], [s0, n0 - s0]], alternative="greater")
     assert s1 / n1 > s0 / n0 and p_value < 1e-3, (counts, p_value)
+
+
+@pytest.mark.slow
+def test_4dof_run_trains_a_top_down_model_that_plans(tmp_path):
+    """run_snre with the 4-DoF model file (``models/topdown_4dof.py``) on tiny sizes, reusing the
+    shipped occupancy network: top-down data, a ratio network that reads the xy plane only and
+    takes ``(x, u)``, and a posterior whose MAP is a top-down grasp."""
+    from sbi_grasp.data.generate import load_dataset
+    from sbi_grasp.geometry import quat_to_matrix
+
+    occ = shipped_model_dir("topdown_4dof") / "occupancy.pt"
+    result = run_snre(rounds=1, preset="smoke", run_dir=tmp_path / "run", progress=False,
+                      model="topdown_4dof", occupancy_from=str(occ), scenes_per_round=2,
+                      grasps_per_scene=16, members=1, epochs=1, heldout_scenes=1,
+                      heldout_grasps=8)
+    assert set(result.table_ii) == {"uniform", "p0", "p1"}
+    member = result.estimators[0].members[0].config
+    assert (member.dof, member.planes, member.grasp_dim) == (4, ("xy",), 5)
+    data = load_dataset(result.run_dir / "round-0" / "data")
+    approach = quat_to_matrix(data["grasps"].reshape(-1, 7)[:, 3:])[:, :, 2]
+    np.testing.assert_allclose(approach[:, 2], -1.0, atol=1e-5)
+    points = load_dataset(result.run_dir / "heldout" / "uniform")["points"][0]
+    best = result.posterior(points).map(num_candidates=64, top_k=2, num_steps=5, seed=0)
+    assert best["grasp"].shape == (7,)
+    R = quat_to_matrix(best["grasp"][3:].double())
+    torch.testing.assert_close(R[:, 2], torch.tensor([0.0, 0.0, -1.0], dtype=R.dtype),
+                               atol=1e-5, rtol=0)

@@ -126,9 +126,8 @@ def test_every_command_error_is_one_line_and_debug_shows_the_traceback(tmp_path)
     # The same through a real process: one line, exit status 1, no traceback.
     (tmp_path / "notes.npy").write_text("x y z")
     res = _run(["plan", str(tmp_path / "notes.npy")], cwd=tmp_path)
-    assert res.returncode == 1 and "Traceback" not in res.stderr
-    assert res.stderr.strip().splitlines()[-1] == (
-        f"Error: {tmp_path / 'notes.npy'} is not a .npy array (numpy.save's format)")
+    assert res.returncode == 1 and res.stderr == (
+        f"Error: {tmp_path / 'notes.npy'} is not a .npy array (numpy.save's format)\n")
     res = _run(["--debug", "plan", str(tmp_path / "notes.npy")], cwd=tmp_path)
     assert res.returncode == 1 and "Traceback" in res.stderr
 
@@ -210,13 +209,9 @@ def test_simulate_progress_names_the_folder_and_pybullet_is_quiet(tmp_path):
     # A corrected rerun after a failed one is not refused: the failure left no manifest.
     res = _run(["simulate", "--scenes", "1", "--objects", str(tmp_path / "nowhere"), "--out",
                 "E"], cwd=tmp_path)
-    assert "object folder not found" in _last_line(res)
+    assert res.returncode == 1 and res.stderr.startswith("Error: object folder not found")
+    assert len(res.stderr.splitlines()) == 1, res.stderr[-2000:]
     assert not (tmp_path / "E" / "dataset.json").exists()
-
-
-def _last_line(res) -> str:
-    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
-    return res.stderr.strip().splitlines()[-1]
 
 
 @pytest.mark.slow
@@ -238,3 +233,55 @@ def test_plan_a_depth_image_from_the_demo_view(tmp_path):
         assert (plan["ranked"][:, 2] >= 0.05).all()
         # The grasp is near the objects the camera saw (within the hand's reach of 10 cm).
         assert np.linalg.norm(plan["points"] - plan["grasp"][:3], axis=1).min() < 0.1
+
+
+def test_demo_picture_is_readable():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+
+    from sbi_grasp.demo import scene_figure
+
+    rng = np.random.default_rng(0)
+    top_down = [0.15, 0.15, 0.1, 1.0, 0.0, 0.0, 0.0]
+    samples = np.tile(top_down, (20, 1))
+    samples[:, :3] += rng.normal(0, 0.01, (20, 3))
+    fig = scene_figure(np.zeros((48, 64, 3), np.uint8),
+                       rng.uniform([0.1, 0.1, 0.06], [0.2, 0.2, 0.12], (2048, 3)),
+                       rng.uniform(0.5, 0.6, (48, 64)), np.array([top_down, top_down]),
+                       np.array([True, False]), "MAP of the 6-DoF model packed_6dof_topdown", 3,
+                       samples)
+    try:
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        titles = [ax.title for ax in fig.axes if ax.title.get_text()]
+        assert len(titles) == 3
+        for title in titles:  # every title lies inside the picture
+            ext = title.get_window_extent(renderer)
+            assert fig.bbox.x0 <= ext.x0 and ext.x1 <= fig.bbox.x1 and ext.y1 <= fig.bbox.y1, \
+                title.get_text()
+        cloud = next(ax for ax in fig.axes if hasattr(ax, "get_zlabel"))
+        assert all("[m]" in label for label in (cloud.get_xlabel(), cloud.get_ylabel(),
+                                                cloud.get_zlabel()))
+        legend = cloud.get_legend()
+        for handle, text in zip(legend.legend_handles, legend.get_texts(), strict=True):
+            if "grasp" in text.get_text() or "grippers" in text.get_text():
+                # grippers are drawn as lines: so are their legend entries
+                assert isinstance(handle, Line2D) and handle.get_linestyle() not in ("None", ""), \
+                    text.get_text()
+                assert handle.get_marker() in ("None", "", None), text.get_text()
+    finally:
+        plt.close(fig)
+
+
+@pytest.mark.slow
+def test_train_with_zero_rounds_trains_the_prior_alone(tmp_path):
+    res = _run(["train", "--preset", "smoke", "--rounds", "0", "--run-dir", "r0"], cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert [line.split(":")[0] for line in res.stdout.splitlines() if line.startswith("GSR")] \
+        == ["GSR of  uniform", "GSR of       p0"]
+    assert "no SNRE round trained" in res.stdout
+    assert (tmp_path / "r0" / "occupancy" / "net.pt").exists()
+    assert not list((tmp_path / "r0").glob("round-*"))

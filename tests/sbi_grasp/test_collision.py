@@ -1,14 +1,21 @@
-"""Planning-time collision check: the observed cloud and the table against the swept hand."""
+"""Planning-time collision check: the cloud, the completed shapes and the table against the hand."""
 
 from __future__ import annotations
 
 import numpy as np
 import pybullet
 import pytest
+import trimesh
 
-from sbi_grasp.collision import CollisionCheckedPlanner, cloud_collisions, hand_boxes
+from sbi_grasp.collision import (
+    CollisionCheckedPlanner,
+    cloud_collisions,
+    hand_boxes,
+    occupancy_collisions,
+    swept_points,
+)
 from sbi_grasp.geometry import TABLE_HEIGHT, TOP_DOWN
-from sbi_grasp.perception import point_cloud
+from sbi_grasp.perception import occupancy_labels, point_cloud
 from sbi_grasp.sim.camera import CameraIntrinsics, look_at, render_depth
 from sbi_grasp.sim.gripper import REASONS, GraspSimulator
 from sbi_grasp.sim.world import World
@@ -117,3 +124,86 @@ def test_bad_input_is_refused(block_scene):
         cloud_collisions(cloud, g, min_points=0)
     with pytest.raises(ValueError, match="boxes"):
         cloud_collisions(cloud, g, boxes=np.zeros((2, 3)))
+
+
+# ---------------------------------------------------------------------------- occupancy term
+
+HIDDEN = (0.12, 0.15, TABLE_HEIGHT + 0.02)  # a 4 cm cube behind a wall, out of the camera's view
+WALL = ((0.005, 0.06, 0.06), (0.20, 0.15, TABLE_HEIGHT + 0.06))
+
+
+@pytest.fixture(scope="module")
+def hidden_scene():
+    world = World()
+    _box(world.p, (0.5, 0.5, 0.025), (0.15, 0.15, TABLE_HEIGHT - 0.025))
+    cube = _box(world.p, (0.02, 0.02, 0.02), HIDDEN, mass=0.1)
+    wall = _box(world.p, *WALL)
+    intr = CameraIntrinsics()
+    T = look_at((0.45, 0.15, 0.13), (0.10, 0.15, 0.08))
+    cloud = point_cloud(render_depth(world, intr, T), intr.K, T, np.random.default_rng(0))
+    meshes = [trimesh.creation.box(extents=[0.04] * 3,
+                                   transform=trimesh.transformations.translation_matrix(HIDDEN)),
+              trimesh.creation.box(extents=2 * np.asarray(WALL[0]),
+                                   transform=trimesh.transformations.translation_matrix(WALL[1]))]
+    yield world, (cube, wall), cloud, meshes
+    world.close()
+
+
+def test_occupancy_term_catches_what_the_camera_did_not_see(hidden_scene):
+    world, bodies, cloud, meshes = hidden_scene
+    # the camera sees the wall, not the cube behind it
+    near_cube = np.linalg.norm(cloud - np.asarray(HIDDEN), axis=1) < 0.03
+    assert not near_cube.any() and (np.abs(cloud[:, 0] - 0.195) < 0.01).sum() > 50
+    grasps = np.stack([
+        _top_down(HIDDEN[0], HIDDEN[1] + 0.045, HIDDEN[2] + 0.04),  # a finger onto the cube
+        _top_down(0.06, 0.05, TABLE_HEIGHT + 0.10),  # free air
+    ])
+    reasons = [REASONS[r] for r in GraspSimulator(world).execute(
+        grasps, list(bodies), finger_force=20.0, lateral_friction=1.0,
+        spinning_friction=1.0).reason]
+    assert reasons[0].startswith("collision") and reasons[1] == "empty"
+    np.testing.assert_array_equal(cloud_collisions(cloud, grasps), [False, False])
+
+    def truth(points, queries):  # the completed shape a perfect network would give
+        return occupancy_labels(meshes, queries).astype(float)
+
+    np.testing.assert_array_equal(occupancy_collisions(truth, cloud, grasps), [True, False])
+    ranked = CollisionCheckedPlanner(_Fixed(grasps), occupancy=truth)
+    np.testing.assert_array_equal(ranked.plan(cloud, None), grasps[[1, 0]])
+    assert ranked.name == "fixed + cloud + occupancy check"
+    np.testing.assert_array_equal(ranked.last["occupancy"], [True, False])
+    np.testing.assert_array_equal(ranked.last["cloud"], [False, False])
+
+
+def test_swept_points_fill_the_swept_boxes():
+    boxes = hand_boxes()
+    pts = swept_points(boxes, spacing=0.01)
+    lo, hi = boxes[:, 0] - [0, 0, 0.05], boxes[:, 1]
+    inside = ((pts[:, None] >= lo - 1e-12) & (pts[:, None] <= hi + 1e-12)).all(-1)
+    assert inside.any(1).all()  # every point in a swept box
+    for k in range(len(boxes)):  # and every swept box filled with neighbours <= 1 cm apart
+        own = np.sort(np.unique(pts[inside[:, k]][:, 2]))
+        assert own[0] == pytest.approx(lo[k, 2]) and own[-1] == pytest.approx(hi[k, 2])
+        assert np.diff(own).max() <= 0.01 + 1e-12
+
+
+def test_trained_planners_offer_their_occupancy_to_the_check(block_scene):
+    from inference.models_store import load_trained
+    from inference.planner import MapPlanner
+
+    _, _, cloud = block_scene
+    t = load_trained(None, model="packed_6dof")
+    planner = MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
+    checked = CollisionCheckedPlanner(planner)
+    assert checked.occupancy == planner.occupancy_probability
+    assert checked.name == "MAP 6-DoF + cloud + occupancy check"
+    assert CollisionCheckedPlanner(planner, occupancy=False).name == "MAP 6-DoF + cloud check"
+    # the network's completed block: occupied at its centre, free well away from it
+    prob = planner.occupancy_probability(cloud, np.array([CENTRE, (0.05, 0.25, 0.2)]))
+    assert prob[0] > 0.5 > prob[1]
+    again = planner.occupancy_probability(cloud.copy(), np.array([CENTRE]))  # cached encoding
+    assert again[0] == pytest.approx(prob[0], abs=1e-6)
+    with pytest.raises(ValueError, match="no occupancy_probability"):
+        CollisionCheckedPlanner(_Fixed(np.zeros((1, 7))), occupancy=True)
+    with pytest.raises(ValueError, match="returned"):
+        occupancy_collisions(lambda c, q: np.zeros(3), cloud, _top_down(0.15, 0.15, 0.2)[None])

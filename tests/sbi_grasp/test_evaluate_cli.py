@@ -40,6 +40,9 @@ def test_model_folders_are_honoured_or_refused(tmp_path):
     res = _run(["--planner", "heuristic", "--model-dir", str(tmp_path)])
     assert res.exit_code == 2
     assert "--model-dir" in res.output and "no requested planner" in res.output
+    # the reported case: map6-topdown reads --model-dir-topdown, so --model-dir alone is refused
+    res = _run(["--planner", "map6-topdown", "--model-dir", str(tmp_path)])
+    assert res.exit_code == 2 and "map6-topdown" in res.output and "--model-dir" in res.output
     empty = tmp_path / "not-a-model"
     empty.mkdir()
     res = _run(["--planner", "map6-topdown", "--model-dir-topdown", str(empty), "--rounds", "1",

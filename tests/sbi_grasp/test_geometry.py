@@ -81,3 +81,16 @@ def test_yaw_zero_is_top_down_and_yaw_rotates_about_z():
     assert abs(g.quat_angle(q, q0) - th) < 1e-7
     R = g.yaw_to_matrix(torch.tensor([[np.cos(th), np.sin(th)]]))
     assert torch.allclose(R[0, :, 2], torch.tensor([0, 0, -1.0], dtype=R.dtype))
+
+
+@pytest.mark.parametrize("dof", [6, 4])
+def test_random_grasps_are_uniform_unit_grasps(dof):
+    h = g.random_grasps(3000, np.random.default_rng(5), dof, low=0.02, high=0.28)
+    assert h.shape == (3000, 7 if dof == 6 else 5)
+    assert h[:, :3].min() >= 0.02 and h[:, :3].max() <= 0.28
+    np.testing.assert_allclose(np.linalg.norm(h[:, 3:], axis=-1), 1, atol=1e-12)
+    # Orientations uniform: their mean is 0 (each coordinate's sd is at most 1/sqrt(2); 5 standard
+    # errors of a 3000-draw mean allowed).
+    assert np.abs(h[:, 3:].mean(0)).max() < 5 * 0.71 / np.sqrt(3000)
+    with pytest.raises(ValueError, match="dof"):
+        g.random_grasps(3, np.random.default_rng(0), dof=5)

@@ -14,6 +14,7 @@ from sbi_grasp.nets.convonet import (
     normalize_coordinates,
     plane_coordinates,
     sample_plane_features,
+    seeded_init,
 )
 
 torch.set_num_threads(1)
@@ -198,3 +199,21 @@ def test_context_rebinds_when_the_planes_change(net):
         torch.testing.assert_close(ctx.occupancy_logits(x), net.logits(b, x), atol=1e-5, rtol=0)
     with pytest.raises(ValueError, match="no occupancy network"):
         GraspContext().occupancy_logits(x)
+
+
+def test_seeded_init_is_reproducible_and_leaves_the_global_rng_alone():
+    state = torch.random.get_rng_state()
+    a, b = ConvOccupancyNet(SMALL, seed=4), ConvOccupancyNet(SMALL, seed=4)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert all(torch.equal(x, y) for x, y in zip(a.parameters(), b.parameters(), strict=True))
+    other = ConvOccupancyNet(SMALL, seed=5)
+    assert not torch.equal(a.decoder.fc_p.weight, other.decoder.fc_p.weight)
+    with seeded_init(4):
+        first = torch.rand(3)
+    with seeded_init(4):
+        assert torch.equal(torch.rand(3), first)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    with seeded_init(None):  # no seed: the global stream, which then moves on
+        torch.rand(1)
+    assert not torch.equal(torch.random.get_rng_state(), state)
+    torch.random.set_rng_state(state)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from sbi_grasp.geometry import quat_to_matrix, random_quat
+from sbi_grasp.geometry import quat_to_matrix, random_grasps
 from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig, sample_plane_features
 from sbi_grasp.nets.ratio import (
     BoundRatios,
@@ -32,14 +32,8 @@ def planes():
 
 
 def grasps(n: int, seed: int, dof: int = 6) -> torch.Tensor:
-    rng = np.random.default_rng(seed)
-    x = rng.uniform(0.02, 0.28, (n, 3))
-    if dof == 6:
-        o = random_quat(n, rng)
-    else:
-        th = rng.uniform(0, 2 * math.pi, n)
-        o = np.stack([np.cos(th), np.sin(th)], 1)
-    return torch.tensor(np.concatenate([x, o], 1), dtype=torch.float32)
+    h = random_grasps(n, np.random.default_rng(seed), dof, low=0.02, high=0.28)
+    return torch.tensor(h, dtype=torch.float32)
 
 
 @pytest.mark.parametrize("cfg", [CFG6, CFG4], ids=["6dof", "4dof"])
@@ -290,3 +284,35 @@ def test_ensemble_chunking_does_not_change_results(planes):
         torch.testing.assert_close(ens.member_log_ratios(planes, h, s), whole, atol=1e-6, rtol=0)
         one = planes.select(1)
         torch.testing.assert_close(ens(one, h[1], s[1]), ens(planes, h, s)[1], atol=1e-6, rtol=0)
+
+
+def test_checkpoint_parameter_names_are_stable():
+    """Checkpoints store the state dict; these names are what the shipped models hold."""
+    est = RatioEstimator(CFG6, seed=0)
+    assert list(est.state_dict()) == [
+        "project.weight", "project.bias", "local.1.weight", "local.1.bias", "local.3.weight",
+        "local.3.bias", "head_mlp.0.weight", "head_mlp.0.bias", "head_mlp.2.weight",
+        "head_mlp.2.bias", "head_mlp.4.weight", "head_mlp.4.bias"]
+    assert [c.stride for c in est.conv_layers] == [(2, 2), (2, 2)]
+    assert [lin.out_features for lin in est.linear_layers] == [32, 32, 1]
+
+
+@pytest.mark.parametrize("cfg", [CFG6, CFG4], ids=["6dof", "4dof"])
+def test_one_forward_serves_estimator_ensemble_and_bound(planes, cfg):
+    """The estimator, the ensemble and BoundRatios run one forward pass: an estimator equals the
+    ensemble of itself alone, a member of an ensemble equals its own evaluation, and the bound
+    ensemble equals the ensemble, all to the bit when the passes are chunked alike."""
+    ens = RatioEnsemble.from_config(RatioEnsembleConfig(cfg, 3), seed=5).eval()
+    ens.requires_grad_(False)
+    pl = planes.select(torch.tensor([0, 2]))
+    h = grasps(2 * 30, 12, cfg.dof).reshape(2, 30, cfg.grasp_dim)
+    S = (torch.arange(60) % 2).float().reshape(2, 30)
+    with torch.no_grad():
+        est = ens.members[1]
+        assert torch.equal(est(pl, h, S), RatioEnsemble([est])(pl, h, S))
+        bound = BoundRatios([ens], pl, chunk_size=ens.chunk_size)
+        assert torch.equal(bound(h, S), ens(pl, h, S))
+        # The training path (features, then the head for each outcome) is the same pass.
+        feats, shape = est.features(pl, h)
+        torch.testing.assert_close(est.head(feats, S.reshape(-1)).reshape(shape), est(pl, h, S),
+                                   atol=0, rtol=0)

@@ -1,15 +1,15 @@
 r"""The health record of one GeodesicHMC run, as plain numbers (``metrics.json``, benchmarks).
 
-:func:`sampler_health` condenses a finished ``pyro.infer.MCMC`` run of
+:func:`sampler_health` condenses the draws of a finished run of
 :class:`~inference.hmc.GeodesicHMC` (and, when given, the way its chains were started) into
 
 ``chains``, ``warmup``, ``draws_per_chain``
     the run's size;
 ``r_hat_max``, ``ess_bulk_min``
     the largest rank-normalised split R-hat and the smallest bulk ESS (ArviZ) over the scalar
-    components: the position and the sign-invariant orientation statistics of
-    :func:`~diagnostics.sbc.orientation_statistics` (a quaternion and its negative are the same
-    grasp, so raw quaternion coordinates would show R-hat where nothing is wrong);
+    components: the position and the nine entries of the grasp's rotation matrix (a quaternion
+    and its negative are the same grasp, so raw quaternion coordinates would show R-hat where
+    nothing is wrong);
 ``accept_mean``, ``divergences``
     the mean Metropolis acceptance probability and the number of divergent transitions after
     warm-up;
@@ -30,8 +30,7 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from diagnostics.arrays import as_numpy
+from arviz_stats.base import array_stats
 
 __all__ = ["HEALTH_KEYS", "sampler_health", "importance_ess", "merge_health"]
 
@@ -42,22 +41,23 @@ HEALTH_KEYS = ("chains", "warmup", "draws_per_chain", "r_hat_max", "ess_bulk_min
 
 def importance_ess(log_weights) -> float:
     """Effective sample size ``(Σ w)² / Σ w²`` of unnormalised log importance weights."""
-    lw = as_numpy(log_weights, "log_weights").ravel()
-    lw = lw[np.isfinite(lw)]
-    if lw.size == 0:
+    lw = torch.as_tensor(log_weights, dtype=torch.float64).flatten()
+    lw = lw[torch.isfinite(lw)]
+    if lw.numel() == 0:
         return 0.0
-    w = np.exp(lw - lw.max())
-    return float(w.sum() ** 2 / (w * w).sum())
+    w = torch.softmax(lw, 0)
+    return float(1.0 / (w * w).sum())
 
 
-def _components(grouped: Mapping[str, torch.Tensor]) -> dict[str, np.ndarray]:
+def _components(grouped: Mapping[str, torch.Tensor]) -> np.ndarray:
+    """``(chains, draws, 12)``: the position and the rotation matrix of each draw."""
     from inference.posterior import sites_to_grasps
+    from sbi_grasp.geometry import quat_to_matrix
 
-    x = as_numpy(grouped["x"], "x")
-    q = grouped["q"]
-    if q.shape[-1] == 2:  # 4-DoF: a yaw vector on S^1, turned into the grasp's quaternion
-        q = sites_to_grasps(torch.as_tensor(grouped["x"]), torch.as_tensor(q))[..., 3:]
-    return {"x": x, "q": as_numpy(q, "q")}
+    x = grouped["x"].detach().double()
+    h = sites_to_grasps(x, grouped["q"].detach().double())
+    R = quat_to_matrix(h[..., 3:] / h[..., 3:].norm(dim=-1, keepdim=True))
+    return torch.cat([x, R.reshape(*R.shape[:-2], 9)], -1).numpy()
 
 
 def sampler_health(mcmc, init: Mapping[str, Any] | None = None) -> dict[str, float]:
@@ -65,31 +65,38 @@ def sampler_health(mcmc, init: Mapping[str, Any] | None = None) -> dict[str, flo
 
     Args:
         mcmc: a ``pyro.infer.MCMC`` that ran a :class:`~inference.hmc.GeodesicHMC` over a grasp
-            model (sites ``x`` and ``q``).
+            model (sites ``x`` and ``q``), or ``(kernel, grouped, warmup)`` for a kernel driven
+            by hand (``grouped``: name → ``(chains, draws, *shape)``).
         init: how the chains were started (``GraspPosterior.last_init``: ``sir_ess``,
             ``distinct_starts``); missing values are NaN.
 
     Returns:
         name → number, the keys of :data:`HEALTH_KEYS`.
     """
-    from diagnostics.mcmc import mcmc_summary, to_datatree
     from inference.hmc import chains
 
-    grouped = {k: v.detach() for k, v in chains(mcmc).items() if k in ("x", "q")}
+    if isinstance(mcmc, tuple):
+        kernel, grouped, warmup = mcmc
+    else:
+        kernel, grouped, warmup = mcmc.kernel, chains(mcmc), mcmc.warmup_steps
+    grouped = {k: v.detach() for k, v in grouped.items() if k in ("x", "q")}
     if set(grouped) != {"x", "q"}:
         raise ValueError(f"the run has no grasp sites x and q (sites: {sorted(grouped)})")
     n_chains, draws = grouped["x"].shape[:2]
-    kernel = mcmc.kernel
     stats = kernel.sample_stats()
     r_hat, ess = math.nan, math.nan
     if n_chains >= 2 and draws >= 4:
-        table = mcmc_summary(to_datatree(_components(grouped)))
-        r_hat = float(table.attrs["max_r_hat"])
-        ess = float(table.attrs["min_ess_bulk"])
+        comp = _components(grouped)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            r = np.asarray(array_stats.rhat(comp, chain_axis=0, draw_axis=1), np.float64)
+            e = np.asarray(array_stats.ess(comp, chain_axis=0, draw_axis=1), np.float64)
+        moving = comp.std(axis=(0, 1)) > 0  # a fixed entry (e.g. top-down rows) has no R-hat
+        r_hat = float(np.max(r[moving])) if moving.any() else math.nan
+        ess = float(np.min(e[moving])) if moving.any() else math.nan
     init = dict(init or {})
     return {
         "chains": int(n_chains),
-        "warmup": int(mcmc.warmup_steps),
+        "warmup": int(warmup),
         "draws_per_chain": int(draws),
         "r_hat_max": r_hat,
         "ess_bulk_min": ess,
@@ -105,7 +112,9 @@ def merge_health(records: Sequence[Mapping[str, float]]) -> dict[str, float]:
 
     ``r_hat_max`` is the largest, ``ess_bulk_min``, ``sir_ess`` and ``distinct_starts`` the
     smallest, ``accept_mean`` the mean, ``divergences`` the sum; the sizes are those of the
-    runs (the largest when they differ). NaN entries are skipped; a key with only NaN stays NaN.
+    runs (the largest when they differ); ``runs`` counts the records and
+    ``global_moves_accepted`` (when recorded) is the mean. NaN entries are skipped; a key with
+    only NaN stays NaN.
     """
     if not records:
         raise ValueError("merge_health needs at least one record")
@@ -129,4 +138,6 @@ def merge_health(records: Sequence[Mapping[str, float]]) -> dict[str, float]:
         "sir_ess": agg("sir_ess", np.min),
         "distinct_starts": agg("distinct_starts", np.min),
         "runs": len(records),
+        **({"global_moves_accepted": agg("global_moves_accepted", np.mean)}
+           if any("global_moves_accepted" in r for r in records) else {}),
     }
