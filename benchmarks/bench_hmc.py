@@ -5,8 +5,15 @@ NUTS on a ``ProjectedNormal`` site reparametrised by ``ProjectedNormalReparam`` 
 Gaussian in R^4 whose direction is q). The target is a uniform prior on S^3 times the factor
 exp(κ μ·q). The statistic is t = μ·q, with E[t] = I_2(κ)/I_1(κ). ESS is ArviZ's bulk ESS
 (``arviz_stats.base.array_stats.ess``, rank-normalised, over all chains). Wall time includes
-warm-up. Each method runs ``--repeats`` times in this one process, side by side; the table shows
-the median of the repeats.
+warm-up. Each method runs ``--repeats`` times, side by side; the table shows the median.
+
+Two comparisons, like for like:
+
+1. one chain each (same draws and warm-up), one thread: the samplers themselves;
+2. the same wall budget on the machine's two cores: GeodesicHMC's ``--chains`` vectorised
+   chains in one process with two threads, against NUTS in two processes (one chain each, one
+   thread each) given as many draws as fit in the same wall time (estimated from the one-chain
+   run, then measured).
 
     python benchmarks/bench_hmc.py [--repeats 3] [--chains 64] [--samples 500] [--warmup 200]
 """
@@ -79,6 +86,42 @@ def run_nuts(seed: int, samples: int, warmup: int) -> dict:
             "accept": float(mcmc.diagnostics()["acceptance rate"]["chain 0"])}
 
 
+def _nuts_worker(job: tuple[int, int, int]) -> dict:
+    seed, samples, warmup = job
+    torch.set_num_threads(1)
+    return run_nuts(seed, samples, warmup)
+
+
+def nuts_two_processes(seed: int, samples: int, warmup: int) -> dict:
+    """Two NUTS chains in two processes at once; ESS over both chains, wall of the pair."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    t0 = time.perf_counter()
+    with ctx.Pool(2) as pool:
+        parts = pool.map(_nuts_worker, [(seed, samples, warmup), (seed + 1000, samples, warmup)])
+    wall = time.perf_counter() - t0
+    return {"wall": wall, "draws": 2 * samples, "ess": sum(p["ess"] for p in parts),
+            "mean": float(np.mean([p["mean"] for p in parts])),
+            "accept": float(np.mean([p["accept"] for p in parts]))}
+
+
+def _table(title: str, rows: dict[str, list[dict]], n_chains: dict[str, int],
+           truth: float) -> None:
+    print(title)
+    head = (f"{'method':44s} {'chains':>6s} {'draws':>7s} {'wall s':>7s} {'ESS':>8s} "
+            f"{'ESS/s':>8s} {'|err|':>8s} {'accept':>7s}")
+    print(head)
+    print("-" * len(head))
+    for name, rs in rows.items():
+        med = {k: statistics.median(r[k] for r in rs) for k in ("wall", "ess", "accept")}
+        err = statistics.median(abs(r["mean"] - truth) for r in rs)
+        eps = statistics.median(r["ess"] / r["wall"] for r in rs)
+        print(f"{name:44s} {n_chains[name]:6d} {rs[0]['draws']:7d} {med['wall']:7.2f} "
+              f"{med['ess']:8.0f} {eps:8.0f} {err:8.5f} {med['accept']:7.3f}")
+    print()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeats", type=int, default=3)
@@ -89,23 +132,32 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     truth = scipy.special.iv(2, KAPPA) / scipy.special.iv(1, KAPPA)
-    rows: dict[str, list[dict]] = {"GeodesicHMC": [], "NUTS + ProjectedNormalReparam": []}
+    print(f"vMF on S^3, kappa={KAPPA}: E[mu.q] = I2/I1 = {truth:.5f}; median of "
+          f"{args.repeats} repeats (warm-up included)\n")
+    # 1. One chain each, one thread.
+    torch.set_num_threads(1)
+    one = {"GeodesicHMC, 1 chain": [], "NUTS + ProjectedNormalReparam, 1 chain": []}
     for r in range(args.repeats):
-        rows["GeodesicHMC"].append(run_geodesic(r, args.chains, args.samples, args.warmup))
-        rows["NUTS + ProjectedNormalReparam"].append(run_nuts(r, args.samples, args.warmup))
-    print(f"vMF on S^3, kappa={KAPPA}: E[mu.q] = I2/I1 = {truth:.5f}; torch threads "
-          f"{torch.get_num_threads()}; median of {args.repeats} repeats (warm-up included)")
-    head = (f"{'method':32s} {'chains':>6s} {'draws':>7s} {'wall s':>7s} {'ESS':>8s} "
-            f"{'ESS/s':>8s} {'|err|':>8s} {'accept':>7s}")
-    print(head)
-    print("-" * len(head))
-    for name, rs in rows.items():
-        med = {k: statistics.median(r[k] for r in rs) for k in ("wall", "ess", "accept")}
-        err = statistics.median(abs(r["mean"] - truth) for r in rs)
-        eps = statistics.median(r["ess"] / r["wall"] for r in rs)
-        n_chains = args.chains if name == "GeodesicHMC" else 1
-        print(f"{name:32s} {n_chains:6d} {rs[0]['draws']:7d} {med['wall']:7.2f} "
-              f"{med['ess']:8.0f} {eps:8.0f} {err:8.5f} {med['accept']:7.3f}")
+        one["GeodesicHMC, 1 chain"].append(run_geodesic(r, 1, args.samples, args.warmup))
+        one["NUTS + ProjectedNormalReparam, 1 chain"].append(
+            run_nuts(r, args.samples, args.warmup))
+    _table("1. one chain each, one thread", one, {k: 1 for k in one}, truth)
+    # 2. The same wall budget on two cores.
+    nuts_per_draw = statistics.median(r["wall"] for r in
+                                      one["NUTS + ProjectedNormalReparam, 1 chain"])
+    nuts_per_draw /= args.samples + args.warmup
+    name_g = f"GeodesicHMC, {args.chains} chains, 1 process x 2 threads"
+    name_n = "NUTS + ProjectedNormalReparam, 2 processes"
+    both = {name_g: [], name_n: []}
+    for r in range(args.repeats):
+        torch.set_num_threads(2)
+        g = run_geodesic(r, args.chains, args.samples, args.warmup)
+        torch.set_num_threads(1)
+        both[name_g].append(g)
+        draws = max(50, int(g["wall"] / nuts_per_draw) - args.warmup)
+        both[name_n].append(nuts_two_processes(r, draws, args.warmup))
+    _table("2. the same wall budget on 2 cores (NUTS draws sized to GeodesicHMC's wall time; "
+           "process start-up included)", both, {name_g: args.chains, name_n: 2}, truth)
 
 
 if __name__ == "__main__":

@@ -3,12 +3,14 @@
 For each held-out scene (VGN packed/test by default) and each proposal p_t, t ≥ 1, of a trained
 model (the shipped 6-DoF model by default), ``--grasps`` grasps are drawn four ways:
 
-* ``short``: GeodesicHMC with the ``default`` preset's settings (``hmc_chains``,
-  ``hmc_warmup``, ``hmc_steps``), as SNRE draws every round's data and Table II;
-* ``long``: the same chains with ``--long-warmup`` warm-up steps of ``--long-steps`` leapfrog
+* ``short``: the ``default`` preset's sampler as SNRE runs it for every round's data and
+  Table II (``hmc_chains``, ``hmc_warmup``, ``hmc_steps``, and an i-SIR global move among
+  ``hmc_candidates`` points after every transition, :mod:`inference.isir`);
+* ``hmc``: the same chains without the global moves (GeodesicHMC alone);
+* ``long``: GeodesicHMC alone with ``--long-warmup`` warm-up steps of ``--long-steps`` leapfrog
   steps;
-* ``old``: the short sampler started the way it was before chains started from distinct
-  points (resampling with replacement from 32 × chains prior draws), for the health record;
+* ``old``: GeodesicHMC alone, 50 chains, started the way the shipped models' proposals were
+  (resampling with replacement from 32 × chains prior draws; 20 warm-up steps of 4);
 * ``hmc-<chains>-<warmup>-<steps>``: any other GeodesicHMC setting (to choose the preset's);
 * ``reference``: sampling-importance-resampling of ``--grasps`` grasps from ``--pool`` exact
   p_0 draws weighted by the learned ratios (exact as the pool grows; its ESS is printed).
@@ -72,11 +74,22 @@ def reference(post, n: int, pool: int, seed: int) -> tuple[dict, float]:
     return {"x": torch.cat(xs)[idx], "q": torch.cat(qs)[idx]}, ess
 
 
-def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start: bool):
+def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start: bool,
+        candidates: int = 1):
     from inference.health import sampler_health
+    from inference.isir import sample_with_global_moves
 
     chains = min(chains, n)
     draws = math.ceil(n / chains)
+    if candidates > 1:
+        grouped, info = sample_with_global_moves(post, draws, num_chains=chains,
+                                                 warmup_steps=warmup, num_steps=steps,
+                                                 candidates=candidates, seed=seed)
+        health = sampler_health((info["kernel"], grouped, warmup), info["init"])
+        health["global_moves_accepted"] = info["moved"]
+        sites = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
+        keep = torch.as_tensor(np.random.default_rng(seed).permutation(draws * chains)[:n])
+        return {k: sites[k][keep] for k in ("x", "q")}, health
     if old_start:  # the former start: resampling with replacement
         prior = post.sample_prior(32 * chains, seed=seed)
         with torch.no_grad():
@@ -124,7 +137,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=default["hmc_steps"])
     parser.add_argument("--long-warmup", type=int, default=400)
     parser.add_argument("--long-steps", type=int, default=10)
-    parser.add_argument("--methods", default="short,old,long,reference",
+    parser.add_argument("--candidates", type=int, default=default["hmc_candidates"])
+    parser.add_argument("--methods", default="short,hmc,old,long,reference",
                         help="comma-separated; also hmc-<chains>-<warmup>-<leapfrog steps>")
     parser.add_argument("--rounds", default=None, help="proposals p_t to test, e.g. 2 (all)")
     parser.add_argument("--seed", type=int, default=1234)
@@ -152,9 +166,12 @@ def main() -> None:
                 else:
                     c, w, s = ((args.chains, args.long_warmup, args.long_steps) if m == "long"
                                else (args.chains, args.warmup, args.steps))
+                    if m == "old":
+                        c, w, s = 50, 20, 4
                     if m.startswith("hmc-"):  # hmc-<chains>-<warmup>-<leapfrog steps>
                         c, w, s = (int(v) for v in m.split("-")[1:])
-                    sites, health = hmc(post, args.grasps, c, w, s, seed, m == "old")
+                    k = args.candidates if m == "short" else 1
+                    sites, health = hmc(post, args.grasps, c, w, s, seed, m == "old", k)
                 seconds = time.perf_counter() - t0
                 g = sites_to_grasps(sites["x"], sites["q"]).double().numpy()
                 ok = np.asarray(sim._execute(scene, g).success, bool)

@@ -25,7 +25,10 @@ simulation. For each round :func:`calibration`
    both and cancels);
 3. feeds :func:`~diagnostics.coverage.expected_coverage` (the truths of one scene share that
    scene's samples: each truth is still compared with draws of its own posterior) and
-   summarises the curve (:func:`~diagnostics.coverage.coverage_summary`, Clopper–Pearson band);
+   summarises the curve (:func:`~diagnostics.coverage.coverage_summary`, the Clopper–Pearson
+   band, which treats truths as independent, and the bootstrap band over scenes of
+   :func:`~diagnostics.coverage.bootstrap_coverage`, which does not; the same code serves
+   :mod:`diagnostics.calibrate`);
 4. as a second view, SBC ranks (:func:`~diagnostics.sbc.sbc_ranks`) of the three position
    coordinates and the sign-invariant orientation statistics
    (:func:`~diagnostics.sbc.orientation_statistics`) of each truth among its samples.
@@ -51,7 +54,12 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from diagnostics.coverage import coverage_band, coverage_summary, expected_coverage
+from diagnostics.coverage import (
+    bootstrap_coverage,
+    coverage_band,
+    coverage_contributions,
+    coverage_summary,
+)
 from diagnostics.sbc import (
     ORIENTATION_STATISTICS,
     orientation_statistics,
@@ -178,10 +186,14 @@ def _draw(posterior: PosteriorLike, m: int, *, num_chains: int, warmup_steps: in
 
 
 def _variant_result(lp_truth: np.ndarray, lp_samples: np.ndarray, stat_truth: np.ndarray,
-                    stat_samples: np.ndarray, levels,
-                    rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    lv, cov = expected_coverage(lp_truth, lp_samples, levels)
+                    stat_samples: np.ndarray, levels, rng: np.random.Generator,
+                    groups: np.ndarray | None = None) -> tuple[np.ndarray, dict]:
+    lv, terms = coverage_contributions(lp_truth, lp_samples, levels)
+    cov = terms.mean(0)
     lower, upper = coverage_band(cov, len(lp_truth))
+    groups = np.arange(len(lp_truth)) if groups is None else groups
+    boot = bootstrap_coverage(terms, groups, n_boot=1000,
+                              rng=np.random.default_rng(rng.integers(2**32)))
     ranks = sbc_ranks(stat_truth, stat_samples, rng=rng)
     m = lp_samples.shape[1]
     p_values, bins = None, None
@@ -201,6 +213,9 @@ def _variant_result(lp_truth: np.ndarray, lp_samples: np.ndarray, stat_truth: np
         "coverage": cov.tolist(),
         "summary": summary,
         "band": {"lower": lower.tolist(), "upper": upper.tolist()},
+        # truths of one scene share its samples: the interval that resamples whole scenes
+        "bootstrap_band": {"lower": boot["low"].tolist(), "upper": boot["high"].tolist(),
+                           "scenes": boot["scenes"]},
         "log_prob_truth": lp_truth.tolist(),
         "sbc": {"statistics": list(SBC_STATISTICS), "m": int(m), "ranks": ranks.tolist(),
                 "p_value": p_values, "bins": bins},
@@ -257,7 +272,7 @@ def posterior_coverage(variants: Mapping[str, Sequence[PosteriorLike]],
         if len(posteriors) != len(truth_grasps):
             raise ValueError(f"variant '{name}' has {len(posteriors)} posteriors for "
                              f"{len(truth_grasps)} scenes of truths")
-        lp_truth, lp_samples, st_truth, st_samples = [], [], [], []
+        lp_truth, lp_samples, st_truth, st_samples, groups = [], [], [], [], []
         for i, (post, g) in enumerate(zip(posteriors, truth_grasps, strict=True)):
             scene_seed = int(np.random.SeedSequence(seed, spawn_key=(v, i)).generate_state(1)[0])
             sites = _draw(post, m_samples, num_chains=num_chains, warmup_steps=warmup_steps,
@@ -273,6 +288,7 @@ def posterior_coverage(variants: Mapping[str, Sequence[PosteriorLike]],
             # below every sample: NaN from -inf arithmetic would hide that, so map it to -inf.
             lt = np.where(np.isnan(lt), -np.inf, lt)
             lp_truth.append(lt)
+            groups += [i] * len(lt)
             lp_samples.append(np.broadcast_to(ls, (len(g), m_samples)))
             st_truth.append(grasp_statistics(g))
             sample_grasps = grasp_statistics(_sites_to_grasps(sites["x"], sites["q"]))
@@ -280,7 +296,7 @@ def posterior_coverage(variants: Mapping[str, Sequence[PosteriorLike]],
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(v, 2**31)))
         lv, res = _variant_result(np.concatenate(lp_truth), np.concatenate(lp_samples),
                                   np.concatenate(st_truth), np.concatenate(st_samples), levels,
-                                  rng)
+                                  rng, np.asarray(groups))
         out["levels"] = lv.tolist()
         out["variants"][name] = res
     return out

@@ -1,7 +1,7 @@
 r"""Figures of an SNRE run: coverage, per-scene success, one scene's posterior, MCMC chains.
 
-Every function returns a :class:`matplotlib.figure.Figure` built without ``pyplot`` (no global
-figure registry, no interactive backend; ``fig.savefig`` renders with Agg).
+Every function returns a :class:`matplotlib.figure.Figure` (``fig.savefig`` renders with Agg);
+all but the ArviZ ones are built without ``pyplot``.
 
 * :func:`plot_coverage`, :func:`plot_calibration`: expected coverage curves
   :math:`c(\alpha)` of the ensemble (thick) and of each member (thin) against the diagonal, with
@@ -15,8 +15,10 @@ figure registry, no interactive backend; ``fig.savefig`` renders with Agg).
   longitude :math:`\operatorname{atan2}(a_y, a_x)` and latitude :math:`\arcsin a_z`; top-down
   (:math:`a = -e_z`) is the south pole.
 * :func:`plot_traces`, :func:`plot_ranks`: trace and rank plots (Vehtari et al. 2021) of the
-  scalar components of a :func:`~diagnostics.mcmc.to_datatree` posterior; in a rank plot the
-  draws of all chains are ranked together and each chain's histogram of ranks should be flat.
+  scalar components of a :func:`~diagnostics.mcmc.to_datatree` posterior, drawn by
+  ``arviz_plots``; in a rank plot the draws of all chains are ranked together and each chain's
+  ECDF of ranks should stay inside the envelope of uniform ranks. These two come through
+  ``pyplot`` (ArviZ's matplotlib backend) and are closed there before they are returned.
 """
 
 from __future__ import annotations
@@ -25,7 +27,6 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
-from scipy import stats
 
 from diagnostics.arrays import as_numpy
 from sbi_grasp.geometry import quat_to_matrix
@@ -317,61 +318,58 @@ def scalar_components(tree, var_names: Sequence[str] | None = None
     return out
 
 
-def plot_traces(tree, var_names: Sequence[str] | None = None, *,
-                max_components: int = 8) -> Figure:
-    """Trace plots (value against draw, one line per chain) and pooled marginal histograms.
+def _component_tree(tree, var_names, max_components):
+    import arviz_base
 
-    Args:
-        tree: ArviZ ``DataTree`` with a ``posterior`` group.
-        var_names: as in :func:`scalar_components`.
-        max_components: at most this many scalar components (in order).
-    """
     comps = scalar_components(tree, var_names)[:max_components]
-    fig = Figure(figsize=(11, 1.7 * len(comps) + 0.4), layout="constrained")
-    axes = fig.subplots(len(comps), 2, squeeze=False, width_ratios=[3, 1])
-    for (label, v), (ax_t, ax_h) in zip(comps, axes, strict=True):
-        for c in range(v.shape[0]):
-            ax_t.plot(v[c], linewidth=0.7, alpha=0.8)
-        ax_t.set_ylabel(label, fontsize=8)
-        ax_h.hist(v.ravel(), bins=30, color="0.4", orientation="horizontal")
-        ax_h.tick_params(labelsize=7)
-        ax_t.tick_params(labelsize=7)
-    axes[-1, 0].set_xlabel("draw")
-    axes[-1, 1].set_xlabel("count")
-    fig.suptitle(f"trace plots: {v.shape[0]} chains × {v.shape[1]} draws", fontsize=10)
+    return arviz_base.from_dict({"posterior": dict(comps)}), comps[0][1].shape
+
+
+def _arviz_figure(plot, *args, **kwargs) -> Figure:
+    """Draw with an ``arviz_plots`` function (matplotlib backend) and hand back its figure.
+
+    ArviZ makes its figure through ``pyplot``; the figure is removed from pyplot's registry
+    at once, so nothing accumulates there (saving it still works).
+    """
+    import matplotlib.pyplot as plt
+
+    pc = plot(*args, backend="matplotlib", **kwargs)
+    fig = pc.viz["figure"].item()
+    plt.close(fig)
     return fig
 
 
-def plot_ranks(tree, var_names: Sequence[str] | None = None, *, max_components: int = 8,
-               bins: int | None = None) -> Figure:
-    """Rank plots: each chain's histogram of the ranks of its draws among all chains' draws.
+def plot_traces(tree, var_names: Sequence[str] | None = None, *,
+                max_components: int = 8) -> Figure:
+    """Trace plots (ArviZ): value against draw, one line per chain.
 
     Args:
         tree: ArviZ ``DataTree`` with a ``posterior`` group.
         var_names: as in :func:`scalar_components`.
         max_components: at most this many scalar components (in order).
-        bins: rank bins (default ``min(20, max(2, draws // 5))``); each chain expects
-            ``draws / bins`` ranks per bin under mixing (dashed line).
     """
-    comps = scalar_components(tree, var_names)[:max_components]
-    ncol = 2
-    nrow = int(np.ceil(len(comps) / ncol))
-    fig = Figure(figsize=(11, 2.2 * nrow + 0.4), layout="constrained")
-    axes = fig.subplots(nrow, ncol, squeeze=False).ravel()
-    for ax, (label, v) in zip(axes, comps, strict=False):
-        chains, draws = v.shape
-        nb = bins or min(20, max(2, draws // 5))
-        ranks = stats.rankdata(v.ravel()).reshape(v.shape)
-        edges = np.linspace(0.5, v.size + 0.5, nb + 1)
-        for c in range(chains):
-            counts, _ = np.histogram(ranks[c], bins=edges)
-            ax.stairs(counts, edges, linewidth=0.8, alpha=0.7)
-        ax.axhline(draws / nb, color="black", linestyle="--", linewidth=1)
-        ax.set_title(label, fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.set_xlim(edges[0], edges[-1])
-    for ax in axes[len(comps):]:
-        ax.set_visible(False)
-    fig.suptitle("rank plots (flat = chains agree; dashed: expected count per bin)",
-                 fontsize=10)
+    import arviz_plots
+
+    sub, (chains, draws) = _component_tree(tree, var_names, max_components)
+    fig = _arviz_figure(arviz_plots.plot_trace, sub)
+    fig.suptitle(f"trace plots: {chains} chains × {draws} draws", fontsize=10)
+    return fig
+
+
+def plot_ranks(tree, var_names: Sequence[str] | None = None, *,
+               max_components: int = 8) -> Figure:
+    """Rank plots (ArviZ): each chain's ranks among all chains' draws, as a fractional ECDF.
+
+    Under mixing every chain's ECDF of ranks stays inside the simultaneous envelope.
+
+    Args:
+        tree: ArviZ ``DataTree`` with a ``posterior`` group.
+        var_names: as in :func:`scalar_components`.
+        max_components: at most this many scalar components (in order).
+    """
+    import arviz_plots
+
+    sub, _ = _component_tree(tree, var_names, max_components)
+    fig = _arviz_figure(arviz_plots.plot_rank, sub)
+    fig.suptitle("rank plots (chains that agree stay inside the envelope)", fontsize=10)
     return fig

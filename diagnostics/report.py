@@ -229,7 +229,36 @@ def _table_ii(metrics: dict) -> str:
     return (_table(header, rows, row_attrs=attrs, cls="table-ii")
             + "<p>Paper's Table II: 7500 held-out scenes × 2000 grasps per proposal with a "
               "3-finger Robotiq hand; this run uses VGN's parallel-jaw Panda hand. The last "
-              "columns split the failures by reason (share of all grasps).</p>")
+              "columns split the failures by reason (share of all grasps).</p>"
+            + _sampler_table(metrics))
+
+
+def _sampler_table(metrics: dict) -> str:
+    """The health of every proposal drawn by Markov chains (``metrics[...]["sampler"]``)."""
+    from inference.health import HEALTH_KEYS
+
+    entries = [(f"round-{t} data (p{t})", metrics[k]["sampler"])
+               for t in range(1, 100) if "sampler" in metrics.get(k := f"round-{t}", {})]
+    entries += [(f"held-out {name}", h["sampler"])
+                for name, h in metrics.get("heldout", {}).items() if "sampler" in h]
+    if not entries:
+        return ""
+    keys = [k for k in HEALTH_KEYS] + ["global_moves_accepted"]
+    keys = [k for k in keys if any(k in rec for _, rec in entries)]
+
+    def fmt(v):
+        if isinstance(v, float) and not math.isfinite(v):
+            return "–"
+        return f"{v:.3g}" if isinstance(v, float) else str(v)
+
+    rows = [[_esc(label)] + [fmt(rec.get(k, math.nan)) for k in keys] for label, rec in entries]
+    return ("<h3>The proposals' sampler</h3>"
+            + _table(["proposal", *keys], rows, cls="sampler-health")
+            + "<p>Per proposal, over its scenes: the largest R-hat and smallest bulk ESS (of the "
+              "position and the rotation matrix's entries), the mean acceptance, the "
+              "divergences, the smallest effective sample size of the starting points' "
+              "importance weights and of distinct starting points. R-hat above 1.05 means the "
+              "chains disagree: the proposal's draws are not those of p_t.</p>")
 
 
 def _coverage_section(calib: dict) -> str:

@@ -127,14 +127,18 @@ def merge_health(records: Sequence[Mapping[str, float]]) -> dict[str, float]:
         v = col(key)
         return float(fn(v)) if v.size else math.nan
 
+    def count(key, fn):
+        v = agg(key, fn)
+        return int(v) if math.isfinite(v) else v
+
     return {
-        "chains": int(agg("chains", np.max)),
-        "warmup": int(agg("warmup", np.max)),
-        "draws_per_chain": int(agg("draws_per_chain", np.max)),
+        "chains": count("chains", np.max),
+        "warmup": count("warmup", np.max),
+        "draws_per_chain": count("draws_per_chain", np.max),
         "r_hat_max": agg("r_hat_max", np.max),
         "ess_bulk_min": agg("ess_bulk_min", np.min),
         "accept_mean": agg("accept_mean", np.mean),
-        "divergences": int(agg("divergences", np.sum)),
+        "divergences": count("divergences", np.sum),
         "sir_ess": agg("sir_ess", np.min),
         "distinct_starts": agg("distinct_starts", np.min),
         "runs": len(records),

@@ -396,8 +396,10 @@ class GraspPosterior:
         else:
             raise ValueError(f"proposal must be 'grid' or 'prior', got {proposal!r}")
         with self._device_scope():
+            # No plates of its own: the model runs under one "grasps" plate (see log_prob).
             res = map_estimate(self.conditioned_model(), candidates=cands, top_k=top_k,
                                num_steps=num_steps, return_all=True, seed=seed,
+                               max_plate_nesting=0,
                                patience=patience, lr=lr,
                                log_density=self.log_density if trace_free else None)
         out = {"x": res["x"].detach(), "q": res["q"].detach(),

@@ -73,6 +73,7 @@ class SNREConfig:
     workers: int = 1
     ray_address: str | None = None
     scenario: str = "packed"
+    friction_prior: str = "robust"
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -83,6 +84,9 @@ class SNREConfig:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         if self.loss not in ("nre", "bnre"):
             raise ValueError(f"loss must be 'nre' or 'bnre', got {self.loss!r}")
+        from sbi_grasp.sim.scene import check_friction_prior
+
+        check_friction_prior(self.friction_prior)
         load_model_module(self.model)
 
     def to_dict(self) -> dict[str, Any]:
@@ -99,12 +103,12 @@ PRESETS: dict[str, dict[str, Any]] = {
                     grasps_per_scene=200, members=5, epochs=15, heldout_scenes=30,
                     heldout_grasps=150, hmc_chains=10, hmc_warmup=20, hmc_steps=4,
                     hmc_candidates=64,
-                    scenes_per_shard=8, workers=2),
+                    scenes_per_shard=8, workers=2, friction_prior="robust"),
     # The paper's budget (7500 scenes × 4000 grasps per round, 5 members, 80 epochs): a cluster.
     "paper": dict(occupancy_scenes=7500, occupancy_epochs=80, scenes_per_round=7500,
                   grasps_per_scene=4000, members=5, epochs=80, heldout_scenes=2000,
                   heldout_grasps=2000, hmc_chains=500, hmc_warmup=200, hmc_steps=10,
-                  scenes_per_shard=25, workers=64, ray_address="auto"),
+                  scenes_per_shard=25, workers=64, ray_address="auto", friction_prior="robust"),
 }
 
 
@@ -220,7 +224,7 @@ def _simulate(config: SNREConfig, out: Path, *, scenes: int, grasps: int, propos
                                objects=config.objects, split=split, n_objects=config.n_objects,
                                scenes_per_shard=config.scenes_per_shard,
                                proposal=getattr(proposal, "name", "custom"),
-                               scenario=config.scenario)
+                               scenario=config.scenario, friction_prior=config.friction_prior)
     return simulate(sim_cfg, out, proposal=proposal, progress=progress,
                     executor=executor_from_options(config.workers, config.ray_address))
 
@@ -297,6 +301,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
         stored.setdefault("scenario", "packed")  # a run recorded without it is packed
+        stored.setdefault("friction_prior", "paper")  # ... and drew μ from the paper's U(1, 2)
         stored.setdefault("hmc_candidates", 1)  # a run recorded without it had no global moves
         if stored != json.loads(json.dumps(config.to_dict())):
             diffs = sorted(k for k in stored if stored[k] != config.to_dict().get(k))
@@ -417,7 +422,8 @@ def load_run(run_dir: str | Path) -> SNREResult:
     cfg_path = root / "config.json"
     if not cfg_path.exists():
         raise FileNotFoundError(f"{root} is not an SNRE run directory (no config.json)")
-    config = SNREConfig(**json.loads(cfg_path.read_text()))
+    # a run recorded without friction_prior drew μ from the paper's U(1, 2)
+    config = SNREConfig(**{"friction_prior": "paper", **json.loads(cfg_path.read_text())})
     occ, _, _ = load_checkpoint(root / "occupancy" / "net.pt", kind="ConvOccupancyNet")
     estimators = []
     t = 0

@@ -113,8 +113,11 @@ def main(threads: int, device: str) -> None:
               help="root seed; scene i draws from SeedSequence(seed, spawn_key=(i,))")
 @click.option("--objects", default=None,
               help="folder of object URDFs (default: $SBI_GRASP_OBJECTS, else the embedded set)")
-@click.option("--split", type=click.Choice(["train", "test"]), default="train", show_default=True,
-              help="which part of the object set scenes draw from (its train/ or test/ folder)")
+@click.option("--split", type=click.Choice(["train", "test", "heldout"]), default="train",
+              show_default=True,
+              help="which part of the object set scenes draw from: its train/ or test/ folder; "
+                   "train leaves out the committed held-out objects, heldout keeps only them "
+                   "(VGN pile/train); train refuses held-out and packed/test objects")
 @click.option("--n-objects", type=click.IntRange(min=1), default=None,
               help="fixed object count (default N ~ Pois(4) + 1)")
 @click.option("--scenes-per-shard", type=click.IntRange(min=1), default=4, show_default=True,
@@ -128,9 +131,13 @@ def main(threads: int, device: str) -> None:
               help="near-surface occupancy queries per scene")
 @click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
               show_default=True, help="scene layout: packed upright objects or a dropped pile")
+@click.option("--friction-prior", type=click.Choice(["robust", "paper"]), default="robust",
+              show_default=True,
+              help="range of the objects' friction: robust U(0.5, 2), which covers the "
+                   "benchmark's 1.0 with margin, or the paper's U(1, 2); recorded in dataset.json")
 def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed, objects, split,
              n_objects, scenes_per_shard, depth_noise, occupancy_uniform,
-             occupancy_surface, scenario) -> None:
+             occupancy_surface, scenario, friction_prior) -> None:
     """Simulate a grasp dataset (resumable: rerun the same command to finish a killed run)."""
     from sbi_grasp.data.executors import executor_from_options
     from sbi_grasp.data.generate import SimulationConfig
@@ -140,7 +147,7 @@ def simulate(scenes, grasps_per_scene, proposal, out, workers, ray_address, seed
         scenes=scenes, grasps_per_scene=grasps_per_scene, proposal=proposal, seed=seed,
         objects=objects, split=split, n_objects=n_objects, scenes_per_shard=scenes_per_shard,
         depth_noise=depth_noise, occupancy_uniform=occupancy_uniform,
-        occupancy_surface=occupancy_surface, scenario=scenario)
+        occupancy_surface=occupancy_surface, scenario=scenario, friction_prior=friction_prior)
     root = run(config, out, executor=executor_from_options(workers, ray_address))
     click.echo(f"dataset written to {root}")
 
@@ -217,13 +224,18 @@ def demo(out, seed, objects, gui, save_view, planner, model_dir) -> None:
               help="reuse a trained occupancy network checkpoint instead of training one")
 @click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
               show_default=True, help="scene layout of the simulated training data")
+@click.option("--friction-prior", type=click.Choice(["robust", "paper"]), default=None,
+              help="range of the objects' friction: robust U(0.5, 2) or the paper's U(1, 2) "
+                   "(default: the preset's, robust for default and paper)")
 def train(preset, rounds, run_dir, model, objects, seed, workers, ray_address,
-          occupancy_from, scenario) -> None:
+          occupancy_from, scenario, friction_prior) -> None:
     """Train the occupancy network and SNRE rounds (inference.run_snre)."""
     from inference.snre import run_snre
 
     overrides = {"model": model, "objects": objects, "seed": seed,
                  "occupancy_from": occupancy_from, "scenario": scenario}
+    if friction_prior is not None:
+        overrides["friction_prior"] = friction_prior
     if workers is not None:
         overrides["workers"] = workers
     if ray_address is not None:
@@ -502,7 +514,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="objects requested per round")
 @click.option("--objects", default=None,
               help="evaluation objects (default: $SBI_GRASP_OBJECTS, else the embedded set); "
-                   "the 'test' split is used")
+                   "see --split")
+@click.option("--split", type=click.Choice(["test", "heldout"]), default="test",
+              show_default=True,
+              help="evaluation split of --objects: its test/ folder (VGN packed/test), or "
+                   "heldout, the committed unseen objects of VGN pile/train")
 @click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
               show_default=True,
               help="scene layout: VGN's packed scenes, or a pile dropped into a box that is "
@@ -544,7 +560,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "rounds are kept in a folder beside it (eval.json: eval.rounds/), so "
                    "rerunning the command resumes (default: out/evaluate/<digest of the "
                    "settings>.json)")
-def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, scenario, dynamics,
+def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, require_reachability, collision_check, workers,
              out) -> None:
@@ -558,7 +574,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, scenario, 
     _check_model_options(planners, {"--model-dir": model_dir,
                                     "--model-dir-topdown": model_dir_topdown,
                                     "--model-dir-4dof": model_dir_4dof})
-    config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects,
+    config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects, split=split,
                            max_consecutive_failures=max_failures,
                            placement_attempts=placement_attempts, scenario=scenario,
                            dynamics=dynamics, allow_contact=allow_contact)
@@ -604,7 +620,9 @@ def report(run_dir, out, scene_index, seed) -> None:
                    "default packed_6dof")
 @click.option("--model-dir", type=click.Path(exists=True, file_okay=False, path_type=Path),
               default=None, help="an SNRE run directory or an exported model folder")
-@click.option("--objects", required=True, help="folder of object URDFs (its test split is used)")
+@click.option("--objects", default=None,
+              help="folder of object URDFs, its test split is used (default: $SBI_GRASP_OBJECTS "
+                   "or the embedded set)")
 @click.option("--scenes", type=click.IntRange(min=1), default=100, show_default=True,
               help="fresh held-out scenes")
 @click.option("--seed", type=int, default=0, show_default=True,

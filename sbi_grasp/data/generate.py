@@ -50,12 +50,16 @@ class SimulationConfig:
         seed: root seed; scene ``i`` uses ``SeedSequence(seed, spawn_key=(i,))``.
         objects: object set, a folder of URDFs or ``None`` for ``$SBI_GRASP_OBJECTS`` / the
             embedded default.
-        split: ``train`` or ``test`` split of the object set.
+        split: ``train``, ``test`` or ``heldout`` split of the object set
+            (:mod:`sbi_grasp.sim.splits`); a ``train`` split that holds held-out or packed/test
+            objects is refused.
         n_objects: fixed object count, or ``None`` for N ~ Pois(4) + 1.
         occupancy_uniform, occupancy_surface: occupancy queries per scene.
         scenes_per_shard: scenes in each shard file.
         depth_noise: ``dex`` (GIGA's model) or ``none``.
         scenario: scene layout, ``packed`` or ``pile`` (:func:`sbi_grasp.sim.scene.build_scene`).
+        friction_prior: range of the objects' friction μ, ``robust`` U(0.5, 2) or ``paper``
+            U(1, 2) (:data:`sbi_grasp.sim.scene.FRICTION_PRIORS`).
     """
 
     scenes: int = 8
@@ -70,6 +74,7 @@ class SimulationConfig:
     scenes_per_shard: int = 4
     depth_noise: str = "dex"
     scenario: str = "packed"
+    friction_prior: str = "robust"
 
     def __post_init__(self) -> None:
         if self.scenes < 1:
@@ -82,11 +87,12 @@ class SimulationConfig:
             raise ValueError(f"n_objects must be ≥ 1 or None, got {self.n_objects}")
         if self.depth_noise not in ("dex", "none"):
             raise ValueError(f"depth_noise must be 'dex' or 'none', got {self.depth_noise!r}")
-        if self.split not in ("train", "test"):
-            raise ValueError(f"split must be 'train' or 'test', got {self.split!r}")
-        from sbi_grasp.sim.scene import check_scenario
+        from sbi_grasp.sim.scene import check_friction_prior, check_scenario
+        from sbi_grasp.sim.splits import check_split
 
+        check_split(self.split)
         check_scenario(self.scenario)
+        check_friction_prior(self.friction_prior)
 
     @property
     def num_shards(self) -> int:
@@ -117,6 +123,7 @@ class SceneSimulator:
         self.config = config
         self.proposal = proposal or proposal_from_name(config.proposal)
         self.objects = object_set(config.objects, split=config.split)
+        _check_training_split(config, self.objects)
         self.intrinsics = CameraIntrinsics()
         self.noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
         self.world = World(gui=gui)
@@ -132,7 +139,8 @@ class SceneSimulator:
 
         self.world.reset()
         scene = build_scene(self.world, self.objects, rng, n_objects=self.config.n_objects,
-                            scenario=self.config.scenario)
+                            scenario=self.config.scenario,
+                            friction_prior=self.config.friction_prior)
         T_world_cam = sample_viewpoint(rng)
         depth = render_depth(self.world, self.intrinsics, T_world_cam)
         depth = self.noise.apply(depth, np.random.default_rng(scene.latent.noise_seed))
@@ -184,11 +192,21 @@ class SceneSimulator:
 
 def check_objects(config: SimulationConfig) -> None:
     """Refuse an object set that cannot make scenes: a missing or empty folder, a URDF that
-    does not parse, a collision mesh that does not load (the errors name the file)."""
+    does not parse, a collision mesh that does not load (the errors name the file), and a
+    ``train`` split holding objects reserved for evaluation (``HeldOutObjectError``)."""
     from sbi_grasp.sim.assets import object_set
 
-    for spec in object_set(config.objects, split=config.split).objects:
+    objects = object_set(config.objects, split=config.split)
+    _check_training_split(config, objects)
+    for spec in objects.objects:
         spec.load_collision_parts()
+
+
+def _check_training_split(config: SimulationConfig, objects) -> None:
+    from sbi_grasp.sim.splits import check_trainable
+
+    if config.split == "train":
+        check_trainable((o.name for o in objects.objects), objects.name)
 
 
 def _short_name(root: Path) -> str:
@@ -215,6 +233,7 @@ def _write_manifest(root: Path, config: SimulationConfig, proposal: Proposal) ->
             raise DatasetMismatchError(f"{path} is not a dataset manifest ({err}); choose "
                                        "another --out or delete it") from err
         old["config"].setdefault("scenario", "packed")  # a manifest without it is packed
+        old["config"].setdefault("friction_prior", "paper")  # ... and has the paper's μ
         if old != manifest:
             diffs = sorted(k for k in set(old["config"]) | set(manifest["config"])
                            if old["config"].get(k) != manifest["config"].get(k))
@@ -284,7 +303,8 @@ def load_dataset(root: str | Path) -> dict[str, np.ndarray]:
     manifest_path = root / "dataset.json"
     if not manifest_path.exists():
         raise FileNotFoundError(f"{root} holds no dataset (no dataset.json)")
-    config = SimulationConfig(**json.loads(manifest_path.read_text())["config"])
+    config = SimulationConfig(**{"friction_prior": "paper",
+                                 **json.loads(manifest_path.read_text())["config"]})
     parts = []
     for k in range(config.num_shards):
         path = shard_path(root, k)

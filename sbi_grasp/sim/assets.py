@@ -42,6 +42,7 @@ import math
 import os
 import warnings
 import xml.etree.ElementTree as ET
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -226,20 +227,30 @@ class UrdfFolder:
         scale: a fixed scale factor or the ``(low, high)`` range of the per-placement factor;
             VGN's packed-scene U(0.7, 0.9) by default.
         name: label of the set; the folder's ``parent/name`` by default.
+        only: keep only the URDFs with these names (file stems), e.g. a split's list.
+        exclude: leave out the URDFs with these names.
 
     Raises:
         FileNotFoundError: the folder, or a URDF's collision mesh, does not exist.
-        ValueError: the folder holds no URDF ("empty object set") or a URDF is unusable.
+        ValueError: the folder holds no URDF ("empty object set"), none is left after ``only``
+            and ``exclude``, or a URDF is unusable.
     """
 
     def __init__(self, path: str | Path, scale: float | tuple[float, float] = VGN_PACKED_SCALE,
-                 name: str | None = None) -> None:
+                 name: str | None = None, *, only: Iterable[str] | None = None,
+                 exclude: Iterable[str] = ()) -> None:
         path = Path(path).expanduser().resolve()
         if not path.is_dir():
             raise FileNotFoundError(f"object folder not found: {path}")
         urdfs = sorted(path.glob("*.urdf"))
         if not urdfs:
             raise ValueError(f"empty object set: no .urdf files in {path}")
+        kept = set(exclude)
+        urdfs = [u for u in urdfs if u.stem not in kept
+                 and (only is None or u.stem in set(only))]
+        if not urdfs:
+            raise ValueError(f"empty object set: no .urdf of {path} is left by the split's "
+                             "object list")
         self.path = path
         self.scale_range = _check_scale_range(scale)
         self.name = name if name is not None else f"{path.parent.name}/{path.name}"
@@ -305,20 +316,39 @@ def object_set(name_or_path: str | Path | None = None, split: str = "train") -> 
             string or path → :class:`UrdfFolder`. A folder with a ``split`` subfolder
             (``packed/`` with ``train/`` and ``test/``) uses that subfolder; a folder of URDFs is
             used as it is for any split.
-        split: ``"train"`` or ``"test"``.
+        split: ``"train"``, ``"test"`` or ``"heldout"`` (:mod:`sbi_grasp.sim.splits`):
+            ``train`` leaves out the held-out objects, ``heldout`` keeps only them (and looks in
+            a ``train/`` subfolder, where they live).
+
+    Raises:
+        ValueError: an unknown split, or ``heldout`` of a set that holds no held-out object.
     """
-    if split not in ("train", "test"):
-        raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+    from sbi_grasp.sim.splits import check_split, heldout_names
+
+    check_split(split)
     if name_or_path is None:
         name_or_path = os.environ.get(OBJECTS_ENV_VAR) or "pybullet_random"
     if not isinstance(name_or_path, str | os.PathLike):
         raise TypeError(f"object set must be a name or a path, got {type(name_or_path).__name__}")
     if name_or_path == "pybullet_random":
+        if split == "heldout":
+            raise ValueError("the embedded pybullet_random set has no 'heldout' split (its "
+                             "'test' split holds its unseen objects)")
         return PybulletRandomObjects(split)
     path = Path(name_or_path).expanduser()
-    if (path / split).is_dir():
-        path = path / split
-    return UrdfFolder(path)
+    folder = "train" if split == "heldout" else split
+    if (path / folder).is_dir():
+        path = path / folder
+    if split == "test":
+        return UrdfFolder(path)
+    base = f"{path.resolve().parent.name}/{path.resolve().name}"
+    if split == "heldout":
+        if not any(u.stem in heldout_names() for u in path.glob("*.urdf")):
+            raise ValueError(f"{path} holds none of the held-out objects (the 'heldout' split "
+                             "is part of VGN's pile/train)")
+        return UrdfFolder(path, name=f"{base}:heldout", only=heldout_names())
+    held = any(u.stem in heldout_names() for u in path.glob("*.urdf"))
+    return UrdfFolder(path, name=f"{base}:train" if held else None, exclude=heldout_names())
 
 
 # --------------------------------------------------------------------------- helpers

@@ -5,8 +5,13 @@ One draw ``z ~ p(z)`` (paper, section IV-A), in the order the random numbers are
 * number of objects ``N ~ Pois(4) + 1`` (or a fixed N; the evaluation protocol uses 5);
 * table pose T_ST relative to its nominal pose (centre of the workspace, top at z = 0.05):
   offset ``(x, y) ~ N(0, 0.008²)`` (std 0.008 m) and yaw ``θ_T ~ U(−5°, 5°)`` about z of F_S;
-* lateral friction ``μ ~ U(1, 2)`` and spinning friction ``γ = ημ``, ``η ~ N(0.002, 0.0001²)``,
+* lateral friction ``μ ~ U(a, b)`` and spinning friction ``γ = ημ``, ``η ~ N(0.002, 0.0001²)``,
   applied to every object with ``changeDynamics`` (the gripper code applies them to the fingers);
+  ``(a, b)`` is the friction prior's range (:data:`FRICTION_PRIORS`): the paper's U(1, 2)
+  (``"paper"``, :func:`build_scene`'s default) or U(0.5, 2) (``"robust"``, the training
+  default, which covers the benchmark's finger–object friction of 1.0 with margin below it; see
+  DESIGN.md). Both draw μ with one uniform number, so the two priors give the same scenes and
+  differ only in μ and γ;
 * finger force ``f ~ U(17.5, 20)`` N per finger (see below);
 * ``noise_seed``, the seed of the depth-noise draw, consumed by the camera code;
 * then up to ``placement_attempts`` placements, VGN's *packed* procedure
@@ -96,10 +101,14 @@ __all__ = [
     "DYNAMICS",
     "VGN_DYNAMICS",
     "check_dynamics",
+    "FRICTION_PRIORS",
+    "check_friction_prior",
 ]
 
 #: Grasp dynamics a scene can be executed under (:meth:`Scene.use_dynamics`).
 DYNAMICS = ("vgn", "prior")
+#: Ranges ``(a, b)`` of the objects' lateral friction ``μ ~ U(a, b)``, by prior name.
+FRICTION_PRIORS = {"paper": (1.0, 2.0), "robust": (0.5, 2.0)}
 #: The clutter-removal benchmark's contact parameters, as VGN's URDFs set them: its Panda hand's
 #: fingers (``panda/hand.urdf``: lateral friction 1.0, spinning friction 0.1, finger joints'
 #: effort limit 20 N) and its objects (``packed/*/X.urdf``: lateral friction 1.0, no spinning
@@ -373,7 +382,8 @@ class Scene:
 def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
                 n_objects: int | None = None,
                 placement_attempts: int = DEFAULT_PLACEMENT_ATTEMPTS, *,
-                scenario: str = "packed", clearance: float = 0.001,
+                scenario: str = "packed", friction_prior: str = "paper",
+                clearance: float = 0.001,
                 settle_max_steps: int = 480, settle_tolerance: float = 0.01) -> Scene:
     """Draw z ~ p(z) and build its settled packed or pile scene in ``world`` (cleared first).
 
@@ -386,6 +396,7 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
             all N objects.
         scenario: ``"packed"`` (objects stood upright side by side) or ``"pile"`` (dropped into
             a box that is then removed); see the module docstring.
+        friction_prior: the range of μ, a name of :data:`FRICTION_PRIORS`.
         clearance: a placed object must be at least this far (m) from those already placed.
         settle_max_steps: bound on the physics steps of one settling phase.
         settle_tolerance: objects rest when every base speed (m/s, and rad/s for the angular
@@ -395,9 +406,11 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
         the scene; ``scene.latent`` holds z with the settled poses.
 
     Raises:
-        ValueError: an unknown ``scenario``; in pile scenes, an object too large for the box.
+        ValueError: an unknown ``scenario`` or ``friction_prior``; in pile scenes, an object
+            too large for the box.
     """
     check_scenario(scenario)
+    check_friction_prior(friction_prior)
     if not isinstance(rng, np.random.Generator):
         raise TypeError(f"rng must be a numpy.random.Generator, got {type(rng).__name__}")
     if not isinstance(object_set, ObjectSet):
@@ -414,7 +427,7 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
     n_requested = int(n_objects) if n_objects is not None else int(rng.poisson(4.0)) + 1
     table_pose = (float(rng.normal(0.0, _TABLE_XY_STD)), float(rng.normal(0.0, _TABLE_XY_STD)),
                   float(rng.uniform(-_TABLE_YAW_MAX, _TABLE_YAW_MAX)))
-    mu = float(rng.uniform(1.0, 2.0))
+    mu = float(rng.uniform(*FRICTION_PRIORS[friction_prior]))
     gamma = float(rng.normal(0.002, 0.0001)) * mu
     finger_force = float(rng.uniform(17.5, 20.0))
     noise_seed = int(rng.integers(0, 2**31 - 1))
@@ -449,6 +462,14 @@ def check_dynamics(dynamics: object) -> str:
     if not isinstance(dynamics, str) or dynamics not in DYNAMICS:
         raise ValueError(f"unknown dynamics {dynamics!r}; choose one of {', '.join(DYNAMICS)}")
     return dynamics
+
+
+def check_friction_prior(name: object) -> str:
+    """``name`` if it names one of :data:`FRICTION_PRIORS`, else a ``ValueError``."""
+    if not isinstance(name, str) or name not in FRICTION_PRIORS:
+        raise ValueError(f"unknown friction prior {name!r}; choose one of "
+                         f"{', '.join(FRICTION_PRIORS)}")
+    return name
 
 
 def check_scenario(scenario: object) -> str:

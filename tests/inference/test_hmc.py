@@ -294,3 +294,14 @@ def test_bad_inputs():
         GeodesicHMC(vmf_factor_model, num_chains=2, init_params={"z": torch.ones(4)}).setup(0)
     with pytest.raises(TypeError):
         chains([1, 2])
+
+
+def test_mass_windows_follow_stan():
+    from inference.warmup import mass_windows
+
+    # Stan's default warm-up of 1000: fast buffer 75, slow windows 25, 50, 100, 200, 500
+    assert mass_windows(1000) == [(75, 100), (100, 150), (150, 250), (250, 450), (450, 950)]
+    assert mass_windows(49) == []  # too short to estimate a variance
+    windows = mass_windows(100)  # short: 15 % fast buffer, terminal buffer of at least 20
+    assert windows[0][0] == 15 and windows[-1][1] == 80
+    assert all(a[1] == b[0] for a, b in zip(windows, windows[1:], strict=False))

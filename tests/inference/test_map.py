@@ -1,6 +1,7 @@
 """map_estimate: known maxima on R^3 × S^3, monotone refinement, boxes, ranking, bad input."""
 
 import math
+import warnings
 
 import pyro
 import pyro.distributions as dist
@@ -156,3 +157,89 @@ def test_bad_inputs():
 
     with pytest.raises(ValueError, match="every candidate"):
         map_estimate(hopeless, num_candidates=10)
+
+
+def test_the_steps_are_geoopts_riemannian_adam():
+    # The update written out in map.py against geoopt's RiemannianAdam on the same gradients:
+    # a sphere site (projection, retraction, transported first moment) and a Euclidean one.
+    import geoopt
+
+    from inference.map import _SiteAdam
+
+    gen = torch.Generator().manual_seed(0)
+    q0 = torch.nn.functional.normalize(torch.randn(5, 4, generator=gen), dim=-1)
+    x0 = torch.randn(5, 3, generator=gen)
+    ref_q = geoopt.ManifoldParameter(q0.clone(), manifold=geoopt.Sphere())
+    ref_x = torch.nn.Parameter(x0.clone())
+    opt = geoopt.optim.RiemannianAdam([{"params": [ref_q], "lr": 0.05},
+                                       {"params": [ref_x], "lr": 0.01}])
+    ours_q, ours_x = _SiteAdam(q0.clone(), 0.05, True), _SiteAdam(x0.clone(), 0.01, False)
+    target = torch.tensor([0.0, 0.6, 0.0, 0.8])
+    for _ in range(12):
+        for p, o in ((ref_q, ours_q), (ref_x, ours_x)):
+            v = p.detach().clone().requires_grad_(True)
+            loss = -((v @ target) ** 2).sum() if v.shape[-1] == 4 else (v**2).sum()
+            (g,) = torch.autograd.grad(loss, v)
+            p.grad = g.clone()
+            o.step(g, 1.0)
+        opt.step()
+        torch.testing.assert_close(ours_q.point, ref_q.detach(), atol=1e-6, rtol=0)
+        torch.testing.assert_close(ours_x.point, ref_x.detach(), atol=1e-6, rtol=0)
+
+
+def test_patience_stops_the_steps_once_the_best_stops_rising():
+    out = map_estimate(model, num_candidates=300, top_k=5, num_steps=400, lr=0.002,
+                       patience=5, seed=3, return_all=True)
+    assert out["steps"] < 400
+    full = map_estimate(model, num_candidates=300, top_k=5, num_steps=400, lr=0.002, seed=3,
+                        return_all=True)
+    assert full["steps"] == 400
+    # Stopped where the best had stalled: within 0.05 nats of the full run.
+    assert float(out["log_prob"]) == pytest.approx(float(full["log_prob"]), abs=0.05)
+    with pytest.raises(ValueError, match="patience"):
+        map_estimate(model, patience=0)
+    with pytest.raises(ValueError, match="min_delta"):
+        map_estimate(model, patience=3, min_delta=-1.0)
+
+
+def test_non_finite_gradients_are_counted_and_reported():
+    from inference.map import NonFiniteGradientWarning
+
+    def kinked():
+        x = pyro.sample("x", dist.Uniform(LO, HI).to_event(1))
+        # The branch not taken is sqrt of a negative number: its zero weight times its NaN
+        # slope makes the gradient NaN where x_0 < 0.15, while the value stays finite.
+        kink = torch.where(x[..., 0] < 0.15, 0.0, torch.sqrt(x[..., 0] - 0.15))
+        pyro.factor("f", kink - ((x - M) ** 2).sum(-1))
+
+    gen = torch.Generator().manual_seed(1)
+    x = torch.rand(8, 3, generator=gen) * 0.3
+    x[:4, 0] = 0.05  # four candidates in the flat, NaN-gradient region
+    with pytest.warns(NonFiniteGradientWarning, match=r"\d+ non-finite gradient entries in 3 "
+                                                      r"of 3 steps"):
+        out = map_estimate(kinked, candidates={"x": x}, top_k=8, num_steps=3)
+    assert math.isfinite(float(out["log_prob"]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", NonFiniteGradientWarning)
+        map_estimate(model, num_candidates=50, top_k=3, num_steps=3, seed=0)
+
+
+def test_a_log_density_is_used_only_where_it_agrees_with_the_trace():
+    calls = []
+
+    def good(values):
+        calls.append(len(values["x"]))
+        return log_density(values["x"], values["q"])
+
+    a = map_estimate(model, num_candidates=200, top_k=4, num_steps=10, seed=2)
+    b = map_estimate(model, num_candidates=200, top_k=4, num_steps=10, seed=2, log_density=good)
+    torch.testing.assert_close(a["x"], b["x"], atol=1e-5, rtol=0)
+    assert len(calls) == 1 + 10 + 1  # the check, the steps, where the last step landed
+
+    def shifted(values):
+        return log_density(values["x"], values["q"]) + 1.0
+
+    with pytest.warns(UserWarning, match="disagrees"):
+        c = map_estimate(model, num_candidates=200, top_k=4, num_steps=10, seed=2,
+                         log_density=shifted)
+    torch.testing.assert_close(a["x"], c["x"], atol=1e-6, rtol=0)

@@ -264,3 +264,22 @@ def test_a_nearly_empty_view_samples_with_a_warning():
             empty.sample((10,))
     finally:
         priors._MIN_PROPOSAL_BUDGET = budget
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal without CUDA")
+def test_cuda_without_a_gpu_is_refused_clearly(tmp_path, cloud):
+    from click.testing import CliRunner
+
+    from sbi_grasp.cli import main
+
+    with pytest.raises(ValueError, match="CUDA is not available"):
+        load_trained(None, model="packed_6dof", device="cuda")
+    np.save(tmp_path / "cloud.npy", cloud)
+    result = CliRunner().invoke(main, ["--device", "cuda", "plan", str(tmp_path / "cloud.npy"),
+                                       "--samples", "0"])
+    assert result.exit_code != 0
+    assert "CUDA is not available" in result.output
+    # The default stays the CPU, and a plan runs there.
+    result = CliRunner().invoke(main, ["--device", "cpu", "plan", str(tmp_path / "cloud.npy"),
+                                       "--samples", "0"])
+    assert result.exit_code == 0, result.output

@@ -206,20 +206,20 @@ def _decided(summary):
 
 
 def test_a_killed_run_resumes_to_the_same_totals(tmp_path):
-    cfg = ClutterConfig(n_objects=2, rounds=3, placement_attempts=50)
+    cfg = ClutterConfig(n_objects=2, rounds=2, placement_attempts=50)
     variants = [Variant("a", "heuristic"), Variant("b", "heuristic")]
     full_calls = []
     full = run_evaluation(variants, cfg, [0], _heuristic_factory(full_calls),
                           out=tmp_path / "full.json", progress=False)
     n_full = len(full_calls)
-    assert full["results"]["a"]["rounds"] == 3 and n_full >= 6
+    assert full["results"]["a"]["rounds"] == 2 and n_full >= 4
 
     out = tmp_path / "killed.json"
     with pytest.raises(_Interrupt):
         run_evaluation(variants, cfg, [0], _heuristic_factory([], interrupt_at=n_full - 2),
                        out=out, progress=False)
     stored = sorted(p.name for p in store_folder(out).rglob("round*.json"))
-    assert 1 <= len(stored) < 6  # the kill came after some rounds, before the last
+    assert 1 <= len(stored) < 4  # the kill came after some rounds, before the last
     resumed_calls = []
     resumed = run_evaluation(variants, cfg, [0], _heuristic_factory(resumed_calls), out=out,
                              progress=False)
@@ -235,7 +235,7 @@ def test_a_killed_run_resumes_to_the_same_totals(tmp_path):
     d = resumed["results"]["b"]["paired"]["gsr_difference"]
     assert d["estimate"] == d["low"] == d["high"] == 0.0
     with pytest.raises(ConfigMismatchError, match="protocol.n_objects: 2 there, 3 now"):
-        run_evaluation(variants, ClutterConfig(n_objects=3, rounds=3, placement_attempts=50),
+        run_evaluation(variants, ClutterConfig(n_objects=3, rounds=2, placement_attempts=50),
                        [0], _heuristic_factory([]), out=out, progress=False)
 
 

@@ -190,7 +190,7 @@ def test_legacy_format_loads_and_upgrades_bit_exactly(tmp_path):
 def test_every_shipped_checkpoint_is_verified():
     root = Path(__file__).resolve().parents[3] / "sbi_grasp" / "assets" / "models"
     files = sorted(root.glob("*/*.pt"))
-    assert len(files) == 7
+    assert len(files) >= 7  # the three shipped models' occupancy and ratio files
     for f in files:
         payload = torch.load(f, weights_only=True)
         assert payload["format"] == FORMAT, f

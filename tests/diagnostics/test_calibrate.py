@@ -1,0 +1,92 @@
+"""Bootstrap coverage intervals over scenes, and `sbi-grasp calibrate` end to end (resumable).
+
+Statistical tolerance: with 4000 exactly uniform credibility levels the curve's deviation from
+the diagonal has a standard deviation below 0.008 at every level; the check allows 0.04 (5 sd).
+"""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from diagnostics.coverage import bootstrap_coverage, coverage_contributions
+from sbi_grasp.cli import main
+
+
+def _terms_from_levels(ell, levels):
+    """Coverage terms of truths whose credibility levels are ``ell`` (m large, no ties)."""
+    m = 999
+    k_gt = np.round(np.asarray(ell) * (m + 1) - 0.5)
+    lps = np.tile(-np.arange(m, dtype=float), (len(ell), 1))  # sample j has density -j
+    lpt = -(k_gt - 0.5)  # k_gt samples lie strictly above the truth
+    return coverage_contributions(lpt, lps, levels)[1]
+
+
+def test_exact_levels_give_the_diagonal_inside_the_band():
+    rng = np.random.default_rng(0)
+    levels = np.linspace(0, 1, 21)
+    terms = _terms_from_levels(rng.uniform(size=4000), levels)
+    b = bootstrap_coverage(terms, rng.integers(0, 200, 4000), n_boot=300, rng=rng)
+    assert np.abs(b["coverage"] - levels).max() < 0.04
+    inner = (levels > 0.05) & (levels < 0.95)
+    assert np.all(b["low"][inner] < b["coverage"][inner])
+    assert np.all(b["high"][inner] > b["coverage"][inner])
+    assert b["scenes"] == 200
+
+
+def test_truth_and_scene_weighting_differ_as_stated():
+    levels = np.array([0.0, 0.5, 1.0])
+    # scene 0: nine truths deep inside their regions; scene 1: one truth far outside
+    terms = _terms_from_levels([0.05] * 9 + [0.95], levels)
+    groups = np.array([0] * 9 + [1])
+    by_truth = bootstrap_coverage(terms, groups, weighting="truth", n_boot=50)
+    by_scene = bootstrap_coverage(terms, groups, weighting="scene", n_boot=50)
+    assert by_truth["coverage"][1] == pytest.approx(0.9)
+    assert by_scene["coverage"][1] == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="weighting"):
+        bootstrap_coverage(terms, groups, weighting="object")
+
+
+def test_bootstrap_intervals_widen_when_truths_share_a_scene():
+    rng = np.random.default_rng(1)
+    levels = np.linspace(0, 1, 11)
+    # 20 scenes, 50 truths each, all truths of a scene at the same level: 20 effective values
+    ell = np.repeat(rng.uniform(size=20), 50)
+    terms = _terms_from_levels(ell, levels)
+    shared = bootstrap_coverage(terms, np.repeat(np.arange(20), 50), n_boot=300, rng=rng)
+    alone = bootstrap_coverage(terms, np.arange(1000), n_boot=300, rng=rng)
+    width = lambda b: (b["high"] - b["low"])[5]  # noqa: E731
+    assert width(shared) > 3 * width(alone)
+
+
+@pytest.mark.slow
+def test_calibrate_command_writes_coverage_and_resumes(smoke_run, tmp_path):
+    out = tmp_path / "cal"
+    # the smoke run's objects: the embedded set (no --objects)
+    args = ["calibrate", "--model-dir", str(smoke_run), "--scenes", "2", "--seed", "3",
+            "--out", str(out), "--grasps", "64,16", "--samples", "8", "--chains", "4",
+            "--warmup", "4", "--leapfrog-steps", "2", "--control-truths", "3"]
+    runner = CliRunner()
+    first = runner.invoke(main, args)
+    assert first.exit_code == 0, first.output
+    result = json.loads((out / "coverage.json").read_text())
+    assert (out / "coverage.png").stat().st_size > 1000
+    assert [r["round"] for r in result["rounds"]] == [0, 1]
+    for r in result["rounds"]:
+        c = r["control"]
+        assert c["truths"] == 2 * 3
+        assert len(c["levels"]) == len(c["coverage"]) == len(c["band_low"])
+        assert all(lo <= v + 1e-12 and v <= hi + 1e-12 for lo, v, hi in
+                   zip(c["band_low"], c["coverage"], c["band_high"], strict=True))
+        assert "scene_weighted" in c
+        if r["truths"]:
+            assert r["ensemble"]["truths"] == r["truths"]
+            assert len(r["members"]) == 2
+    records = (out / "scenes" / "round-1.jsonl").read_text()
+    again = runner.invoke(main, args)  # resumes: nothing is sampled again
+    assert again.exit_code == 0, again.output
+    assert (out / "scenes" / "round-1.jsonl").read_text() == records
+    assert json.loads((out / "coverage.json").read_text())["rounds"] == result["rounds"]
+    changed = runner.invoke(main, [*args[:-1], "4"])
+    assert changed.exit_code != 0 and "other settings" in changed.output
