@@ -41,12 +41,16 @@ def main() -> None:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("summary", help="the JSON written by sbi-grasp evaluate --out")
+    parser.add_argument("--reference", default=None,
+                        help="the row to pair against (default: the run's first)")
     parser.add_argument("--against", default=None,
                         help="a second summary of the same seeds and rounds to pair with")
     args = parser.parse_args()
     summary = json.loads(open(args.summary).read())
     results = summary["results"]
-    ref = summary["reference"]
+    ref = args.reference or summary["reference"]
+    if ref not in results:
+        raise SystemExit(f"no row {ref!r} in {args.summary}; rows: {', '.join(results)}")
 
     def rounds(key):
         return {(s["seed"], r["round"]): r for s in results[key]["seeds"] for r in s["rounds"]}

@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -90,19 +91,26 @@ def main() -> None:
     parser.add_argument("--scenario", default="packed", choices=["packed", "pile"])
     parser.add_argument("--scenes", type=int, default=40)
     parser.add_argument("--grasps", type=int, default=200)
-    parser.add_argument("--proposal", default="uniform", choices=["uniform", "topdown"])
+    parser.add_argument("--proposal", default="uniform",
+                        choices=["uniform", "topdown", "p0", "p1", "p2"],
+                        help="p0, p1, p2: the run proposals of the shipped --model")
+    parser.add_argument("--model", default="packed_6dof")
     parser.add_argument("--mu", default="0.5,0.6,0.7,0.8,0.9,1.0,1.25,1.5,2.0")
     parser.add_argument("--seed", type=int, default=1215)
     parser.add_argument("--out", type=Path, default=Path("runs/friction.json"))
     args = parser.parse_args()
     mus = np.array(sorted(float(v) for v in args.mu.split(",")))
-    config = SimulationConfig(objects=args.objects, split="train", proposal=args.proposal,
+    config = SimulationConfig(objects=args.objects, split="train",
                               scenario=args.scenario, seed=args.seed)
     done = json.loads(args.out.read_text()) if args.out.exists() else {"scenes": []}
     if done.get("settings", None) not in (None, vars(args) | {"out": str(args.out)}):
         raise SystemExit(f"{args.out} holds another measurement; pass another --out")
     done["settings"] = vars(args) | {"out": str(args.out)}
-    sim = SceneSimulator(config)
+    from bench_simulate import make_proposal
+
+    run_dir = tempfile.TemporaryDirectory()
+    sim = SceneSimulator(config, make_proposal(args.proposal, args.model,
+                                               Path(run_dir.name) / "r"))
     try:
         for i in tqdm(range(len(done["scenes"]), args.scenes), desc="scenes", unit="scene"):
             done["scenes"].append(_scene(sim, i, args, mus))
@@ -112,6 +120,7 @@ def main() -> None:
             os.replace(tmp, args.out)
     finally:
         sim.close()
+        run_dir.cleanup()
     report(done, mus)
 
 
@@ -125,7 +134,8 @@ def report(done: dict, mus: np.ndarray) -> None:
     print("|---|---|---|---|")
     for mu, kk in zip(mus, k, strict=True):
         lo, hi = _wilson(int(kk), total)
-        print(f"| {mu:.2f} | {int(kk)} | {100 * kk / total:.2f} % | {100 * lo:.2f}–{100 * hi:.2f} |")
+        print(f"| {mu:.2f} | {int(kk)} | {100 * kk / total:.2f} % | "
+              f"{100 * lo:.2f}–{100 * hi:.2f} |")
     rng = np.random.default_rng(0)
     boot = rng.integers(0, len(n), size=(2000, len(n)))
     paper = PRIORS["paper U(1, 2)"]

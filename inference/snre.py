@@ -4,10 +4,15 @@
 
 1. simulate scenes with occupancy labels and train the occupancy network (the prior's eq. 4);
 2. round t = 0, 1, ...: draw grasps from the proposal p_t (p_0 = occupancy prior × uniform
-   orientation, sampled exactly; p_t for t ≥ 1 ∝ p_0 Π_{k<t} r̂_k, sampled with GeodesicHMC),
-   simulate their outcomes, and train the ratio ensemble r̂_t on them;
+   orientation, sampled exactly; p_t for t ≥ 1 ∝ p_0 Π_{k<t} r̂_k, sampled with GeodesicHMC
+   and, with ``hmc_candidates`` > 1, global i-SIR moves), simulate their outcomes, and train the
+   ratio ensemble r̂_t on them;
 3. measure each proposal's grasp success rate on held-out scenes (the paper's Table II: uniform,
    p_0, p_1, ..., p_rounds).
+
+p_t is a tempered posterior ∝ p_0 · p(S=1 | h)^t (each r̂_k estimates p(S=1 | h) / p_k(S=1)):
+the proposal and the planner's target. The calibrated posterior of round t is p̂_t ∝ p_t · r̂_t;
+``sbi-grasp calibrate`` tests its coverage.
 
 Everything lands in a run directory; every step is skipped when its output already exists, and
 dataset generation resumes shard by shard, so a killed run restarted with the same call goes on
@@ -19,7 +24,10 @@ Run directory::
     occupancy/data/            scenes with occupancy labels;  occupancy/net.pt
     round-<t>/data/            grasps from p_t and outcomes;   round-<t>/ratio.pt (+ history)
     heldout/<proposal>/        held-out scenes for Table II
-    metrics.json               per-step metrics (IoU, losses, GSR per proposal)
+    metrics.json               per-step metrics (IoU, losses, GSR per proposal, and the
+                               sampler health of every HMC-drawn proposal: "round-<t>" and
+                               "heldout" → <proposal> → "sampler")
+    round-<t>/sampler.jsonl    per-scene health records behind it (also heldout/p<t>.sampler.jsonl)
 """
 
 from __future__ import annotations
@@ -199,7 +207,8 @@ class SNREResult:
     metrics: dict[str, Any]
 
     def posterior(self, points, rounds: int | None = None) -> GraspPosterior:
-        """p̂_t(h | S=1, o=1, P) for a new point cloud, using the first ``rounds`` ensembles."""
+        """p_0 Π_{k<rounds} r̂_k for a new point cloud (all rounds by default): the planner's
+        (tempered) posterior; see the module docstring for the calibrated one."""
         used = self.estimators if rounds is None else self.estimators[:rounds]
         return GraspPosterior(points, self.occupancy, used, model=self.config.model)
 

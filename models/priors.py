@@ -155,8 +155,8 @@ class OccupancyPrior(TorchDistribution):
             raise RuntimeError(
                 f"occupancy prior: {total} of {n} samples accepted after {proposals} uniform "
                 f"proposals, the largest occupancy probability seen {float(w.max()):.2g}: the "
-                "occupancy network sees nothing occupied (is the point cloud empty or the "
-                "network untrained?)")
+                "occupancy network sees almost nothing occupied (is the point cloud empty or "
+                "the network untrained?)")
         ess = float(w.sum() ** 2 / (w * w).sum())
         idx = torch.multinomial(w, n - total, replacement=True)
         warnings.warn(

@@ -247,8 +247,9 @@ def test_a_nearly_empty_view_samples_with_a_warning():
     budget = priors._MIN_PROPOSAL_BUDGET
     priors._MIN_PROPOSAL_BUDGET = 20_000
     try:
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings(record=True) as caught, torch.random.fork_rng():
             warnings.simplefilter("always")
+            torch.manual_seed(0)
             x = prior.sample((500,))
     finally:
         priors._MIN_PROPOSAL_BUDGET = budget
@@ -260,7 +261,7 @@ def test_a_nearly_empty_view_samples_with_a_warning():
     empty = OccupancyPrior(lambda x: torch.full((len(x),), -40.0), max_proposals=1)
     priors._MIN_PROPOSAL_BUDGET = 20_000
     try:
-        with pytest.raises(RuntimeError, match="sees nothing occupied"):
+        with pytest.raises(RuntimeError, match="almost nothing occupied"):
             empty.sample((10,))
     finally:
         priors._MIN_PROPOSAL_BUDGET = budget

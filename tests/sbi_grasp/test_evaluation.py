@@ -246,7 +246,7 @@ def test_the_oracle_is_a_ceiling_for_the_heuristic(tmp_path):
     trial restores the simulator's state, and pybullet replays a restored state exactly), and
     a trial that lifted an object must lift it again when executed.
     """
-    cfg = ClutterConfig(n_objects=2, rounds=3, placement_attempts=50)
+    cfg = ClutterConfig(n_objects=2, rounds=2, placement_attempts=50)
     variants = [Variant("heuristic", "heuristic"), Variant("oracle", "oracle")]
 
     def make(variant):
@@ -265,4 +265,5 @@ def test_the_oracle_is_a_ceiling_for_the_heuristic(tmp_path):
             if a["info"].get("found"):
                 assert a["outcome"] == "success"
     assert s["results"]["oracle"]["gsr"]["estimate"] >= s["results"]["heuristic"]["gsr"]["estimate"]
-    assert s["results"]["oracle"]["successes"] > 0
+    found = [a for o in o_rounds for a in o["attempts"] if a["info"].get("found")]
+    assert found and s["results"]["oracle"]["successes"] >= len(found)

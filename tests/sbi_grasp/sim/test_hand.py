@@ -106,3 +106,14 @@ def test_the_simulated_hand_has_the_panda_inner_gap(width, fits):
         reason = REASONS[sim.execute(h, [block], finger_force=20.0, lateral_friction=1.0,
                                      spinning_friction=0.002).reason[0]]
     assert reason.startswith("collision") != fits, reason
+
+
+def test_shipped_urdf_is_what_fit_boxes_writes():
+    # The URDF is generated: rerunning its script with the default tolerance reproduces it.
+    import importlib.util
+
+    script = shipped_hand_urdf().with_name("fit_boxes.py")
+    spec = importlib.util.spec_from_file_location("fit_boxes", script)
+    fit = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fit)
+    assert fit.urdf(0.002) == shipped_hand_urdf().read_text()
