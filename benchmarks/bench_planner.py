@@ -14,8 +14,9 @@ or the embedded set), the same for every mode. Modes:
 * ``--levers``: one thread, one process; every cloud is planned with each MAP setting in turn,
   from the paper's (exact p_0 candidates, 100 steps of lr 0.01 through a Pyro trace) to the
   default, one change at a time;
-* ``--first-plan N``: N fresh processes per side (with ``--compare``, else this checkout only),
-  each timing its first and its next plans after loading a model.
+* ``--first-plan N``: N fresh processes per side (with ``--compare DIR``, a checkout, also
+  that side; then no side-by-side run), each timing its first and its next three plans after
+  loading a model.
 
     python benchmarks/bench_planner.py [--scenes 10] [--compare DIR] [--levers]
         [--first-plan 3] [--models packed_6dof ...]
@@ -258,7 +259,7 @@ def main() -> None:
     if args.first_plan:
         for model in models:
             first_plan(pcs, args.compare, args.first_plan, model)
-    if args.compare is not None:
+    if args.compare is not None and not args.first_plan:
         out = compare(pcs, args.compare, models)
         if args.json:
             Path(args.json).write_text(json.dumps(out, indent=1))

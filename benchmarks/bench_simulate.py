@@ -14,8 +14,8 @@ The grasps are executed as the generator does, in one ``GraspSimulator.execute``
 simulator's per-grasp trial (its ``_grasp`` method, wrapped by a timer on this one instance) is
 timed so that trial time can be attributed to how each grasp ends (``REASONS``); the rest of the
 call (the state restores between trials, the candidate tests) is reported as overhead. For
-comparison, ``--single`` also executes each grasp in a call of its own. The first two scenes
-fill the mesh caches and are not counted.
+comparison, ``--single`` also executes each grasp in a call of its own. The first
+``--warmup`` scenes fill the mesh caches and are not counted.
 """
 
 from __future__ import annotations
@@ -83,6 +83,8 @@ def main() -> None:
                                                                    "p1", "p2"])
     parser.add_argument("--model", default="packed_6dof")
     parser.add_argument("--seed", type=int, default=7)
+    parser.add_argument("--warmup", type=int, default=2,
+                        help="first scenes, not counted (they fill the mesh caches)")
     parser.add_argument("--single", action="store_true",
                         help="also time one execute call per grasp")
     args = parser.parse_args()
@@ -98,7 +100,7 @@ def main() -> None:
         sim = SceneSimulator(config, proposal)
         world = sim.world
         try:
-            for i in range(args.scenes + 2):
+            for i in range(args.scenes + args.warmup):
                 for attempt in range(20):
                     rng = scene_rng(config.seed, i, attempt)
                     t0 = time.perf_counter()
@@ -132,7 +134,7 @@ def main() -> None:
                     for h in grasps:
                         gripper.execute(h[None], scene.object_ids, **dyn)
                 t8 = time.perf_counter()
-                if i < 2:
+                if i < args.warmup:
                     continue
                 rows.append((t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4, t6 - t5, t7 - t6))
                 single.append(t8 - t7)
@@ -158,14 +160,14 @@ def main() -> None:
     if args.single:
         print(f"| (grasps, one execute call per grasp) | {1e3 * np.median(single):.0f} ms | |")
     n = counts.sum()
-    print("| outcome | grasps | median per grasp | share of grasp time |")
-    print("|---|---|---|---|")
+    print("| outcome | grasps | median per grasp | mean per grasp | share of grasp time |")
+    print("|---|---|---|---|---|")
     grasp_time = rows[:, 6].sum()
     for r in REASONS:
         v = per_reason[r]
         if v:
             print(f"| {r} | {len(v)} ({100 * len(v) / n:.1f} %) | {1e3 * np.median(v):.1f} ms | "
-                  f"{100 * sum(v) / grasp_time:.1f} % |")
+                  f"{1e3 * np.mean(v):.1f} ms | {100 * sum(v) / grasp_time:.1f} % |")
     fixed = rows[:, :6].sum(1)
     per_grasp = rows[:, 6] / args.grasps
     print(f"per scene: fixed cost {1e3 * np.median(fixed):.0f} ms, per grasp "

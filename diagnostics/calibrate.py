@@ -16,7 +16,8 @@ intended for planning and is *not* what coverage tests.) Successful grasps drawn
 
 1. simulate ``scenes`` fresh scenes of the held-out split (``seed`` fixes them; the same scenes
    serve every round), with ``grasps[t]`` grasps per scene from :math:`p_t` (exactly for
-   :math:`t=0`, by GeodesicHMC with the SNRE ``default`` preset's settings for :math:`t \ge 1`);
+   :math:`t=0`, for :math:`t \ge 1` by the SNRE ``default`` preset's sampler, GeodesicHMC
+   with its global moves);
    every successful grasp is a truth;
 2. per scene with a truth and per variant — the ensemble :math:`\hat r_t`, and each member
    :math:`r_{t,i}` in its place — draw ``m_samples`` samples of :math:`\hat p_t` by GeodesicHMC
@@ -83,11 +84,12 @@ class ModelProposal:
     """
 
     def __init__(self, model_dir: str | None, model: str, rounds_used: int, *, chains: int,
-                 warmup: int, steps: int) -> None:
+                 warmup: int, steps: int, candidates: int = 1) -> None:
         self.model_dir = None if model_dir is None else str(model_dir)
         self.model = model
         self.rounds_used = rounds_used
         self.chains, self.warmup, self.steps = chains, warmup, steps
+        self.candidates = candidates
         self.name = f"p{rounds_used}"
         self._trained = None
 
@@ -108,8 +110,16 @@ class ModelProposal:
         else:
             chains = min(self.chains, n)
             draws = math.ceil(n / chains)
-            sites = post.sample(draws, num_chains=chains, warmup_steps=self.warmup,
-                                num_steps=self.steps, seed=seed)
+            if self.candidates > 1:  # as SNRE samples it: with global i-SIR moves
+                from inference.isir import sample_with_global_moves
+
+                grouped, _ = sample_with_global_moves(
+                    post, draws, num_chains=chains, warmup_steps=self.warmup,
+                    num_steps=self.steps, candidates=self.candidates, seed=seed)
+                sites = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
+            else:
+                sites = post.sample(draws, num_chains=chains, warmup_steps=self.warmup,
+                                    num_steps=self.steps, seed=seed)
             keep = torch.as_tensor(rng.permutation(draws * chains)[:n])
             sites = {k: v[keep] for k, v in sites.items()}
         return sites_to_grasps(sites["x"], sites["q"]).double().numpy()
@@ -324,8 +334,8 @@ def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *
                 "control_truths": control_truths}
     header = {"model": trained.model, "model_dir": None if model_dir is None else str(model_dir),
               "objects": objects, "scenes": scenes, "seed": seed, "grasps": grasps[:n_rounds],
-              "proposal_sampler": {k: preset[k] for k in ("hmc_chains", "hmc_warmup",
-                                                          "hmc_steps")},
+              "proposal_sampler": {k: preset.get(k, 1) for k in (
+                  "hmc_chains", "hmc_warmup", "hmc_steps", "hmc_candidates")},
               **settings}
     hpath = root / "settings.json"
     if hpath.exists():
@@ -341,7 +351,8 @@ def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *
     for t in rounds:
         proposal = ModelProposal(header["model_dir"], trained.model, t,
                                  chains=preset["hmc_chains"], warmup=preset["hmc_warmup"],
-                                 steps=preset["hmc_steps"])
+                                 steps=preset["hmc_steps"],
+                                 candidates=preset.get("hmc_candidates", 1))
         cfg = SimulationConfig(scenes=scenes, grasps_per_scene=grasps[t], seed=seed,
                                objects=objects, split="test", scenes_per_shard=4)
         data_dir = simulate(cfg, root / "data" / f"p{t}", proposal=proposal, progress=progress)

@@ -6,14 +6,14 @@ Pybullet collides a mesh of a moving body as the convex hull of its vertices, gr
 collision margin of 1 mm (measured: the support of VGN's hand in every axis direction lies 1 mm
 beyond the hull's). The meshes are ``franka_panda/meshes/collision/{hand,finger}.obj`` of
 ``pybullet_data``, the same files as VGN's ``panda/meshes/collision``. Each hull is cut into
-horizontal layers (z of its own link frame). A layer becomes the box around its
-cross-sections, grown by the margin in x and y (and below the lowest and above the highest
-layer); it grows while each of its four sides (±x, ±y) stays within ``tolerance`` of the hull's
-face it stands for: a side that moves by ``d`` across a layer of thickness ``t`` leaves a step
-``d·t / hypot(d, t)`` away from that face. The boxes enclose pybullet's shape and the per-link
-bounding boxes equal pybullet's; within a cross-section a box fills the rounded corners of the
-outline. Box primitives in pybullet keep their margin
-inside, so a box collides at its faces.
+horizontal layers (z of its own link frame). A layer becomes the box around its cross-sections,
+grown by the margin in x and y (and below the lowest and above the highest layer); it grows
+while each of its four sides (±x, ±y) stays within ``tolerance`` of the hull's face it stands
+for (``PAD_TOLERANCE`` on the fingers' closing side, where the pads hold things): a side that
+moves by ``d`` across a layer of thickness ``t`` leaves a step ``d·t / hypot(d, t)`` away from
+that face. The boxes enclose pybullet's shape and the per-link bounding boxes equal pybullet's;
+within a cross-section a box fills the rounded corners of the outline. Box primitives in
+pybullet keep their margin inside, so a box collides at its faces.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ import pybullet_data
 import trimesh
 
 MARGIN = 0.001
+#: Tolerance on the fingers' inner (closing) side, where the pads touch what they hold.
+PAD_TOLERANCE = 0.0005
 FINGER_JOINT_Z = 0.0584
 FINGER_TRAVEL = 0.04
 
@@ -36,8 +38,13 @@ def hull(path: Path) -> trimesh.Trimesh:
     return trimesh.convex.convex_hull(np.asarray(vertices))
 
 
-def layers(shape: trimesh.Trimesh, tolerance: float, step: float = 2.5e-4) -> list[np.ndarray]:
-    """Boxes ``(2, 3)`` (min, max) of the layers of ``shape`` (see the module docstring)."""
+def layers(shape: trimesh.Trimesh, tolerance: float | tuple[float, float, float, float],
+           step: float = 2.5e-4) -> list[np.ndarray]:
+    """Boxes ``(2, 3)`` (min, max) of the layers of ``shape`` (see the module docstring).
+
+    ``tolerance`` is one number or one per side, in the order (−x, +x, −y, +y).
+    """
+    tolerance = np.broadcast_to(np.asarray(tolerance, dtype=float), (4,))
     z_lo, z_hi = shape.bounds[:, 2]
     zs = np.linspace(z_lo, z_hi, max(3, int(np.ceil((z_hi - z_lo) / step)) + 1))
     sides = []  # (x-, x+, y-, y+) of each cross-section
@@ -59,7 +66,7 @@ def layers(shape: trimesh.Trimesh, tolerance: float, step: float = 2.5e-4) -> li
             chunk = sides[start:end + 2]
             change = chunk.max(0) - chunk.min(0)  # how far each side moves inside the layer
             thick = zs[end + 1] - zs[start]
-            if (change * thick / np.hypot(change, thick)).max() > tolerance:
+            if (change * thick / np.hypot(change, thick) > tolerance).any():
                 break
             end += 1
         lo, hi = box(start, end)
@@ -115,16 +122,18 @@ def _finger_xml(name: str, joint: str, boxes: list[np.ndarray], sign: int) -> st
 def urdf(tolerance: float) -> str:
     root = Path(pybullet_data.getDataPath()) / "franka_panda" / "meshes" / "collision"
     palm = layers(hull(root / "hand.obj"), tolerance)
-    finger = layers(hull(root / "finger.obj"), tolerance)
+    # The pads' side (−y of the left finger) is where objects are held: tighter there.
+    finger = layers(hull(root / "finger.obj"), (tolerance, tolerance, PAD_TOLERANCE, tolerance))
     palm_xml = "".join(_box_xml(b, "    ") for b in palm)
     return f"""<?xml version="1.0" ?>
 <!--
   The Panda hand of VGN's benchmark as box primitives, written by fit_boxes.py (next to this
-  file) with tolerance {tolerance} m: horizontal layers of the convex hulls of pybullet_data's
-  franka_panda/meshes/collision/hand.obj and finger.obj, grown by pybullet's 1 mm collision
-  margin. Link frame at the flange, approach axis +z, fingers opening along +/-y; finger joints
-  at z = {FINGER_JOINT_Z}, travel 0..{FINGER_TRAVEL} m each. Masses, inertias, joint limits and
-  contact parameters are those of VGN's panda/hand.urdf; the base inertial frame sits at z = 0.04.
+  file) with tolerance {tolerance} m ({PAD_TOLERANCE} m on the pads' side): horizontal layers of
+  the convex hulls of pybullet_data's franka_panda/meshes/collision/hand.obj and finger.obj,
+  grown by pybullet's 1 mm collision margin. Link frame at the flange, approach axis +z,
+  fingers opening along +/-y; finger joints at z = {FINGER_JOINT_Z}, travel 0..{FINGER_TRAVEL} m
+  each. Masses, inertias, joint limits and contact parameters are those of VGN's
+  panda/hand.urdf; the base inertial frame sits at z = 0.04.
   The fingers mimic each other; pybullet ignores <mimic>, the simulator adds a gear constraint.
 -->
 <robot name="sbi_grasp_hand">

@@ -1,11 +1,12 @@
 <?xml version="1.0" ?>
 <!--
   The Panda hand of VGN's benchmark as box primitives, written by fit_boxes.py (next to this
-  file) with tolerance 0.002 m: horizontal layers of the convex hulls of pybullet_data's
-  franka_panda/meshes/collision/hand.obj and finger.obj, grown by pybullet's 1 mm collision
-  margin. Link frame at the flange, approach axis +z, fingers opening along +/-y; finger joints
-  at z = 0.0584, travel 0..0.04 m each. Masses, inertias, joint limits and
-  contact parameters are those of VGN's panda/hand.urdf; the base inertial frame sits at z = 0.04.
+  file) with tolerance 0.002 m (0.0005 m on the pads' side): horizontal layers of
+  the convex hulls of pybullet_data's franka_panda/meshes/collision/hand.obj and finger.obj,
+  grown by pybullet's 1 mm collision margin. Link frame at the flange, approach axis +z,
+  fingers opening along +/-y; finger joints at z = 0.0584, travel 0..0.04 m
+  each. Masses, inertias, joint limits and contact parameters are those of VGN's
+  panda/hand.urdf; the base inertial frame sits at z = 0.04.
   The fingers mimic each other; pybullet ignores <mimic>, the simulator adds a gear constraint.
 -->
 <robot name="sbi_grasp_hand">
@@ -265,66 +266,93 @@
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01212"/>
-      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00002 0.01409 0.00563"/>
+      <geometry><box size="0.02291 0.02639 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01212"/>
-      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00002 0.01409 0.00563"/>
+      <geometry><box size="0.02291 0.02639 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00002 0.01240 0.02537"/>
-      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01262"/>
+      <geometry><box size="0.02296 0.02646 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00002 0.01240 0.02537"/>
-      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00001 0.01363 0.01262"/>
+      <geometry><box size="0.02296 0.02646 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00003 0.01115 0.03186"/>
-      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00001 0.01317 0.01962"/>
+      <geometry><box size="0.02297 0.02653 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00003 0.01115 0.03186"/>
-      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00001 0.01317 0.01962"/>
+      <geometry><box size="0.02297 0.02653 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00005 0.01007 0.03836"/>
-      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 0.01221 0.02637"/>
+      <geometry><box size="0.02249 0.02554 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00005 0.01007 0.03836"/>
-      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 0.01221 0.02637"/>
+      <geometry><box size="0.02249 0.02554 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00006 0.00902 0.04485"/>
-      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00003 0.01096 0.03286"/>
+      <geometry><box size="0.02179 0.02395 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00006 0.00902 0.04485"/>
-      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00003 0.01096 0.03286"/>
+      <geometry><box size="0.02179 0.02395 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00008 0.00799 0.05048"/>
-      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00005 0.00991 0.03936"/>
+      <geometry><box size="0.02108 0.02196 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00008 0.00799 0.05048"/>
-      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00005 0.00991 0.03936"/>
+      <geometry><box size="0.02108 0.02196 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05385"/>
-      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00007 0.00886 0.04585"/>
+      <geometry><box size="0.02038 0.01996 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05385"/>
-      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00007 0.00886 0.04585"/>
+      <geometry><box size="0.02038 0.01996 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00008 0.00783 0.05098"/>
+      <geometry><box size="0.01967 0.01792 0.00375"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00008 0.00783 0.05098"/>
+      <geometry><box size="0.01967 0.01792 0.00375"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05322"/>
+      <geometry><box size="0.01590 0.01671 0.00075"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00001 0.00725 0.05322"/>
+      <geometry><box size="0.01590 0.01671 0.00075"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00021 0.00714 0.05422"/>
+      <geometry><box size="0.01381 0.01646 0.00125"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00021 0.00714 0.05422"/>
+      <geometry><box size="0.01381 0.01646 0.00125"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
   </link>
@@ -361,66 +389,93 @@
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01212"/>
-      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.01409 0.00563"/>
+      <geometry><box size="0.02291 0.02639 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01212"/>
-      <geometry><box size="0.02297 0.02731 0.01999"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00002 -0.01409 0.00563"/>
+      <geometry><box size="0.02291 0.02639 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00002 -0.01240 0.02537"/>
-      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01262"/>
+      <geometry><box size="0.02296 0.02646 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00002 -0.01240 0.02537"/>
-      <geometry><box size="0.02260 0.02578 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01363 0.01262"/>
+      <geometry><box size="0.02296 0.02646 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00003 -0.01115 0.03186"/>
-      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01317 0.01962"/>
+      <geometry><box size="0.02297 0.02653 0.00700"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00003 -0.01115 0.03186"/>
-      <geometry><box size="0.02190 0.02420 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="-0.00001 -0.01317 0.01962"/>
+      <geometry><box size="0.02297 0.02653 0.00700"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00005 -0.01007 0.03836"/>
-      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00002 -0.01221 0.02637"/>
+      <geometry><box size="0.02249 0.02554 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00005 -0.01007 0.03836"/>
-      <geometry><box size="0.02119 0.02227 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00002 -0.01221 0.02637"/>
+      <geometry><box size="0.02249 0.02554 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00006 -0.00902 0.04485"/>
-      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00003 -0.01096 0.03286"/>
+      <geometry><box size="0.02179 0.02395 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00006 -0.00902 0.04485"/>
-      <geometry><box size="0.02049 0.02027 0.00650"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00003 -0.01096 0.03286"/>
+      <geometry><box size="0.02179 0.02395 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00008 -0.00799 0.05048"/>
-      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00005 -0.00991 0.03936"/>
+      <geometry><box size="0.02108 0.02196 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00008 -0.00799 0.05048"/>
-      <geometry><box size="0.01978 0.01824 0.00475"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00005 -0.00991 0.03936"/>
+      <geometry><box size="0.02108 0.02196 0.00650"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
     <collision>
-      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05385"/>
-      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00007 -0.00886 0.04585"/>
+      <geometry><box size="0.02038 0.01996 0.00650"/></geometry>
     </collision>
     <visual>
-      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05385"/>
-      <geometry><box size="0.01590 0.01671 0.00200"/></geometry>
+      <origin rpy="0 0 0" xyz="0.00007 -0.00886 0.04585"/>
+      <geometry><box size="0.02038 0.01996 0.00650"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00008 -0.00783 0.05098"/>
+      <geometry><box size="0.01967 0.01792 0.00375"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00008 -0.00783 0.05098"/>
+      <geometry><box size="0.01967 0.01792 0.00375"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05322"/>
+      <geometry><box size="0.01590 0.01671 0.00075"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="0.00001 -0.00725 0.05322"/>
+      <geometry><box size="0.01590 0.01671 0.00075"/></geometry>
+      <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
+    </visual>
+    <collision>
+      <origin rpy="0 0 0" xyz="-0.00021 -0.00714 0.05422"/>
+      <geometry><box size="0.01381 0.01646 0.00125"/></geometry>
+    </collision>
+    <visual>
+      <origin rpy="0 0 0" xyz="-0.00021 -0.00714 0.05422"/>
+      <geometry><box size="0.01381 0.01646 0.00125"/></geometry>
       <material name="grey"><color rgba="0.8 0.8 0.8 1"/></material>
     </visual>
   </link>
