@@ -124,6 +124,7 @@ def main() -> None:
     from inference.posterior import sites_to_grasps
     from inference.snre import PRESETS
     from sbi_grasp.data.generate import SceneSimulator, SimulationConfig, scene_rng
+    from sbi_grasp.sim.gripper import GraspSimulator
 
     default = PRESETS["default"]
     parser = argparse.ArgumentParser()
@@ -155,6 +156,7 @@ def main() -> None:
     for i in range(args.scenes):
         rng = scene_rng(args.seed, i)
         scene, points, _ = sim.observe(rng)
+        hand = GraspSimulator(sim.world)  # one hand per scene: every set runs on the same one
         for t in rounds:
             post = trained.posterior(points, rounds=t)
             for m in methods:
@@ -174,7 +176,8 @@ def main() -> None:
                     sites, health = hmc(post, args.grasps, c, w, s, seed, m == "old", k)
                 seconds = time.perf_counter() - t0
                 g = sites_to_grasps(sites["x"], sites["q"]).double().numpy()
-                ok = np.asarray(sim._execute(scene, g).success, bool)
+                ok = np.asarray(hand.execute(g, scene.object_ids,
+                                             **scene.grasp_dynamics()).success, bool)
                 pos, ori = spreads(g)
                 rows.append({"scene": i, "proposal": f"p{t}", "method": m,
                              "successes": int(ok.sum()), "grasps": len(ok),

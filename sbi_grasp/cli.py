@@ -374,7 +374,8 @@ def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None
 
 
 def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None, *,
-                       model_dir_topdown: Path | None = None, oracle_candidates: int = 50):
+                       model_dir_topdown: Path | None = None, oracle_candidates: int = 50,
+                       oracle_from: str | None = None):
     from inference.models_store import load_trained
     from inference.planner import (
         BestOfProposalPlanner,
@@ -388,7 +389,11 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
     if name == "oracle":
         from sbi_grasp.evaluation import OraclePlanner
 
-        return OraclePlanner(oracle_candidates)
+        first = None
+        if oracle_from is not None:
+            first = _make_base_planner(oracle_from, model_dir, model_dir_4dof,
+                                       model_dir_topdown=model_dir_topdown)
+        return OraclePlanner(oracle_candidates, planner=first)
     if name == "map4":
         t = load_trained(model_dir_4dof, model="topdown_4dof")
         return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
@@ -451,16 +456,19 @@ class _ReachPerRound:
 class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
-    def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates) -> None:
+    def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
+                 oracle_from=None) -> None:
         self.model_dir = model_dir
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
         self.oracle_candidates = oracle_candidates
+        self.oracle_from = oracle_from
 
     def __call__(self, variant):
         planner = _make_base_planner(variant.planner, self.model_dir, self.model_dir_4dof,
                                      model_dir_topdown=self.model_dir_topdown,
-                                     oracle_candidates=self.oracle_candidates)
+                                     oracle_candidates=self.oracle_candidates,
+                                     oracle_from=self.oracle_from)
         if variant.collision_check:
             from sbi_grasp.collision import CollisionCheckedPlanner
 
@@ -546,6 +554,10 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="run directory or model folder of map4 (default: the shipped topdown_4dof)")
 @click.option("--oracle-candidates", type=click.IntRange(min=1), default=50, show_default=True,
               help="candidates the oracle tries per view")
+@click.option("--oracle-from", type=click.Choice([p for p in _PLANNERS if p != "oracle"]),
+              default=None,
+              help="the oracle tries this planner's ranked candidates first (default: the "
+                   "heuristic's and its own top-down and random ones only)")
 @click.option("--require-reachability", is_flag=True,
               help="also run every planner behind the arm's IK and path check (Panda arm), and "
                    "report both")
@@ -562,8 +574,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "settings>.json)")
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
-             model_dir_4dof, oracle_candidates, require_reachability, collision_check, workers,
-             out) -> None:
+             model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
+             collision_check, workers, out) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -571,7 +583,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     from sbi_grasp.sim.gripper import panda_hand
 
     planners = tuple(dict.fromkeys(planners))
-    _check_model_options(planners, {"--model-dir": model_dir,
+    readers = planners + ((oracle_from,) if oracle_from and "oracle" in planners else ())
+    if oracle_from is not None and "oracle" not in planners:
+        raise click.UsageError("--oracle-from is an option of --planner oracle, which is not "
+                               "requested")
+    _check_model_options(readers, {"--model-dir": model_dir,
                                     "--model-dir-topdown": model_dir_topdown,
                                     "--model-dir-4dof": model_dir_4dof})
     config = ClutterConfig(n_objects=n_objects, rounds=rounds, objects=objects, split=split,
@@ -586,8 +602,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     stamp = {"model_dir": path(model_dir), "model_dir_topdown": path(model_dir_topdown),
              "model_dir_4dof": path(model_dir_4dof), "oracle_candidates": oracle_candidates,
              "hand": str(panda_hand().urdf)}
+    if oracle_from is not None:
+        stamp["oracle_from"] = oracle_from
     out = default_out(config, stamp) if out is None else out
-    factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates)
+    factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
+                               oracle_from)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -5,7 +5,9 @@ For each view the oracle proposes up to ``max_candidates`` grasps from the obser
 trial restores the state: a copy of the world, not the world), and executes the first that
 lifted an object. When none did, it executes its first candidate (the heuristic's grasp). It
 sees the simulator, so it bounds what a planner of the observed cloud can reach under the same
-scenes, views, dynamics and contact rule; it is not a planner a robot could run.
+scenes, views, dynamics and contact rule; it is not a planner a robot could run. Given a
+planner (``evaluate --oracle-from map6``), it tries that planner's ranked candidates first, so
+it bounds that planner too.
 
 Candidates, in the order they are tried:
 
@@ -120,6 +122,8 @@ class OraclePlanner:
     Args:
         max_candidates: most candidates tried per view.
         batch: candidates tried before looking for a success (then twice as many, ...).
+        planner: a planner whose ranked candidates are tried first (then
+            :func:`oracle_candidates` fill the budget); ``None``: only those.
 
     Attributes:
         last_info: ``{"tried": n, "found": bool}`` of the last call.
@@ -127,17 +131,25 @@ class OraclePlanner:
 
     name = "oracle"
 
-    def __init__(self, max_candidates: int = 50, *, batch: int = 4) -> None:
+    def __init__(self, max_candidates: int = 50, *, batch: int = 4, planner=None) -> None:
         if not (isinstance(max_candidates, int) and max_candidates >= 1):
             raise ValueError(f"max_candidates must be a positive int, got {max_candidates!r}")
         self.max_candidates = max_candidates
         self.batch = batch
-        self.name = f"oracle (best of {max_candidates} in the simulator)"
+        self.planner = planner
+        first = ("" if planner is None
+                 else f", {getattr(planner, 'name', 'the planner')}'s candidates first")
+        self.name = f"oracle (best of {max_candidates} in the simulator{first})"
         self.last_info: dict = {}
 
     def plan_with_trials(self, points: np.ndarray, rng: np.random.Generator,
                          trial: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
-        candidates = oracle_candidates(points, rng, self.max_candidates)
+        own = (np.zeros((0, 7)) if self.planner is None
+               else np.asarray(self.planner.plan(points, rng), float).reshape(-1, 7))
+        own = own[:self.max_candidates]
+        rest = self.max_candidates - len(own)
+        candidates = (np.concatenate([own, oracle_candidates(points, rng, rest)])
+                      if rest > 0 else own)
         if len(candidates) == 0:
             self.last_info = {"tried": 0, "found": False}
             return candidates
@@ -157,3 +169,8 @@ class OraclePlanner:
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         raise TypeError("the oracle needs the simulator: the harness calls plan_with_trials")
+
+    def close(self) -> None:
+        close = getattr(self.planner, "close", None)
+        if close is not None:
+            close()

@@ -25,7 +25,7 @@ def test_every_option_has_help():
     text = _run(["--help"]).output
     for option in ("--model-dir", "--model-dir-4dof", "--model-dir-topdown", "--rounds",
                    "--seeds", "--first-seed", "--dynamics", "--allow-contact", "--scenario",
-                   "--oracle-candidates"):
+                   "--oracle-candidates", "--oracle-from"):
         assert option in text
 
 
@@ -43,6 +43,8 @@ def test_model_folders_are_honoured_or_refused(tmp_path):
     # the reported case: map6-topdown reads --model-dir-topdown, so --model-dir alone is refused
     res = _run(["--planner", "map6-topdown", "--model-dir", str(tmp_path)])
     assert res.exit_code == 2 and "map6-topdown" in res.output and "--model-dir" in res.output
+    res = _run(["--planner", "heuristic", "--oracle-from", "map6"])
+    assert res.exit_code == 2 and "--oracle-from" in res.output
     empty = tmp_path / "not-a-model"
     empty.mkdir()
     res = _run(["--planner", "map6-topdown", "--model-dir-topdown", str(empty), "--rounds", "1",

@@ -267,3 +267,22 @@ def test_the_oracle_is_a_ceiling_for_the_heuristic(tmp_path):
     assert s["results"]["oracle"]["gsr"]["estimate"] >= s["results"]["heuristic"]["gsr"]["estimate"]
     found = [a for o in o_rounds for a in o["attempts"] if a["info"].get("found")]
     assert found and s["results"]["oracle"]["successes"] >= len(found)
+
+
+def test_the_oracle_tries_a_given_planners_candidates_first():
+    rng = np.random.default_rng(0)
+    points = rng.uniform([0.12, 0.12, 0.05], [0.16, 0.15, 0.11], (2048, 3))
+    mine = np.array([[0.14, 0.13, 0.09, 1, 0, 0, 0], [0.14, 0.13, 0.08, 0, 1, 0, 0]], float)
+    tried = []
+
+    def trial(grasps):  # lifts an object with the sixth candidate only
+        start = sum(len(t) for t in tried)
+        tried.append(grasps)
+        return np.arange(start, start + len(grasps)) == 5
+
+    oracle = OraclePlanner(12, batch=4, planner=FunctionPlanner("mine", lambda p, r: mine))
+    out = oracle.plan_with_trials(points, np.random.default_rng(1), trial)
+    np.testing.assert_array_equal(tried[0][:2], mine)
+    np.testing.assert_array_equal(out[0], np.concatenate(tried)[5])
+    assert oracle.last_info == {"tried": 6, "found": True} and len(out) == 12
+    assert [len(t) for t in tried] == [4, 8]
