@@ -289,7 +289,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     """
     from inference.nre import train_ensemble
     from inference.occupancy import occupancy_iou, train_occupancy
-    from sbi_grasp.data.generate import load_dataset
+    from sbi_grasp.data.generate import SimulationConfig, check_objects, load_dataset
     from sbi_grasp.data.proposals import UniformProposal
     from sbi_grasp.nets.checkpoint import load_checkpoint, save_checkpoint
     from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
@@ -304,6 +304,8 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
         raise TypeError(f"run_snre got unknown settings {sorted(unknown)}")
     config = SNREConfig(**{**PRESETS[preset], **overrides})
     module = load_model_module(config.model)
+    # refuse training objects reserved for evaluation (or unusable) before anything is written
+    check_objects(SimulationConfig(objects=config.objects, split="train"))
     root = Path(run_dir)
     root.mkdir(parents=True, exist_ok=True)
     cfg_path = root / "config.json"

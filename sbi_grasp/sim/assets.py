@@ -245,9 +245,9 @@ class UrdfFolder:
         urdfs = sorted(path.glob("*.urdf"))
         if not urdfs:
             raise ValueError(f"empty object set: no .urdf files in {path}")
-        kept = set(exclude)
-        urdfs = [u for u in urdfs if u.stem not in kept
-                 and (only is None or u.stem in set(only))]
+        left_out, wanted = set(exclude), None if only is None else set(only)
+        urdfs = [u for u in urdfs
+                 if u.stem not in left_out and (wanted is None or u.stem in wanted)]
         if not urdfs:
             raise ValueError(f"empty object set: no .urdf of {path} is left by the split's "
                              "object list")
@@ -343,7 +343,7 @@ def object_set(name_or_path: str | Path | None = None, split: str = "train") -> 
         return UrdfFolder(path)
     base = f"{path.resolve().parent.name}/{path.resolve().name}"
     if split == "heldout":
-        if not any(u.stem in heldout_names() for u in path.glob("*.urdf")):
+        if path.is_dir() and not any(u.stem in heldout_names() for u in path.glob("*.urdf")):
             raise ValueError(f"{path} holds none of the held-out objects (the 'heldout' split "
                              "is part of VGN's pile/train)")
         return UrdfFolder(path, name=f"{base}:heldout", only=heldout_names())

@@ -147,3 +147,29 @@ def test_simulated_heldout_dataset_records_its_split(tmp_path):
 
     latent = json.loads(load_dataset(root)["latent"][0])
     assert set(latent["object_names"]) <= set(listed) and latent["object_names"]
+
+
+def test_evaluate_on_the_heldout_split_draws_only_listed_objects(tmp_path):
+    listed = sorted(heldout_names())[:3]
+    for name in [*listed, "my_cube"]:
+        _box_object(tmp_path / "objs", name)
+    out = tmp_path / "eval.json"
+    res = CliRunner().invoke(main, ["evaluate", "--planner", "heuristic", "--rounds", "1",
+                                    "--n-objects", "3", "--objects", str(tmp_path / "objs"),
+                                    "--split", "heldout", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(out.read_text())
+    assert summary["config"]["split"] == "heldout"
+    placed = [o for s in summary["results"]["heuristic"]["seeds"] for r in s["rounds"]
+              for o in r["objects"]]
+    assert placed and set(placed) <= set(listed)
+
+
+def test_train_refuses_packed_test_objects_before_writing_the_run(tmp_path):
+    name = sorted(packed_test_names())[0]
+    _box_object(tmp_path / "objs", name)
+    run = tmp_path / "run"
+    res = CliRunner().invoke(main, ["train", "--preset", "smoke", "--rounds", "1",
+                                    "--objects", str(tmp_path / "objs"), "--run-dir", str(run)])
+    assert res.exit_code != 0 and name in res.output and "reserved" in res.output
+    assert not run.exists()
