@@ -536,12 +536,17 @@ def _drop_pile(world: World, object_set: ObjectSet, rng: np.random.Generator,
 
 
 def _check_fits_box(spec: ObjectSpec, largest_factor: float) -> None:
-    extents = spec.load_collision_mesh().extents * largest_factor
-    if extents.max() > PILE_BOX_INNER_WIDTH:
+    """Refuse an object that cannot lie on the pile box's floor at its largest scale: its
+    middle extent must fit the box's width and its longest the floor's diagonal (a long, thin
+    object lies across the box, as a table leg does)."""
+    extents = np.sort(spec.load_collision_mesh().extents * largest_factor)
+    diagonal = PILE_BOX_INNER_WIDTH * math.sqrt(2.0)
+    if extents[1] > PILE_BOX_INNER_WIDTH or extents[2] > diagonal:
         raise ValueError(
-            f"object {spec.name!r} ({spec.urdf}) is too large for the pile box: its largest "
-            f"extent at scale {spec.scale * largest_factor:.3g} is {extents.max():.3f} m, the "
-            f"box is {PILE_BOX_INNER_WIDTH} m wide inside")
+            f"object {spec.name!r} ({spec.urdf}) is too large for the pile box: at scale "
+            f"{spec.scale * largest_factor:.3g} its extents are "
+            f"{', '.join(f'{e:.3f}' for e in extents[::-1])} m, the box is "
+            f"{PILE_BOX_INNER_WIDTH} m wide inside ({diagonal:.3f} m across its floor)")
 
 
 def _random_quaternion(rng: np.random.Generator) -> np.ndarray:

@@ -269,13 +269,20 @@ def test_pile_bad_input(world, objects, tmp_path):
     rng = np.random.default_rng(0)
     with pytest.raises(ValueError, match="unknown scenario 'heap'.*packed, pile"):
         build_scene(world, objects, rng, scenario="heap")
-    big = trimesh.creation.box(extents=[0.30, 0.05, 0.05])
+    big = trimesh.creation.box(extents=[0.40, 0.05, 0.05])  # longer than the floor's diagonal
     big.export(tmp_path / "plank_collision.obj")
     (tmp_path / "plank.urdf").write_text(_URDF.format(name="plank"))
     with pytest.raises(ValueError, match="'plank'.*too large for the pile box"):
         build_scene(world, UrdfFolder(tmp_path), rng, n_objects=2, scenario="pile")
     # the packed scenario has no box: the same plank is placed
     assert build_scene(world, UrdfFolder(tmp_path, scale=0.5), rng, n_objects=1).latent.n_objects
+    # a long, thin object (a table leg, 0.28 m) lies across the box's floor and is dropped
+    leg_dir = tmp_path / "leg"
+    leg_dir.mkdir()
+    trimesh.creation.box(extents=[0.28, 0.03, 0.03]).export(leg_dir / "leg_collision.obj")
+    (leg_dir / "leg.urdf").write_text(_URDF.format(name="leg"))
+    assert build_scene(world, UrdfFolder(leg_dir), rng, n_objects=1,
+                       scenario="pile").latent.n_objects == 1
 
 
 def test_cli_scenario_is_recorded_and_checked(tmp_path):
