@@ -91,6 +91,15 @@ class ConvONetConfig:
     padding: float = 0.1
     workspace_size: float = 0.3
 
+    @classmethod
+    def tiny(cls, **overrides) -> ConvONetConfig:
+        """A network small enough to train in seconds that still has every kind of layer
+        (two U-Net levels, two ResNet-FC blocks each side): for tests and quick experiments.
+        ``overrides`` replace single fields."""
+        sizes = dict(c_dim=8, hidden_dim=16, plane_resolution=16, unet_depth=2,
+                     unet_start_filters=8, encoder_blocks=2, decoder_blocks=2)
+        return cls(**{**sizes, **overrides})
+
     def __post_init__(self) -> None:
         for f in fields(self):
             value = getattr(self, f.name)

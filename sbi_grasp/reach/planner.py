@@ -64,7 +64,7 @@ class GraspMotion:
 
 def grasp_motion(arm_world: ArmWorld, grasp, *, seed=0, require_path: bool = True,
                  pregrasp_distance: float = 0.05, ik_restarts: int = 8,
-                 path_timeout: float = 2.0, symmetric: bool = True) -> GraspMotion:
+                 path_timeout: float | None = None, symmetric: bool = True) -> GraspMotion:
     """IK, approach and path for one grasp ``h: (7,)`` in the arm world's current cloud.
 
     Args:
@@ -75,7 +75,9 @@ def grasp_motion(arm_world: ArmWorld, grasp, *, seed=0, require_path: bool = Tru
             after a verified IK.
         pregrasp_distance: pregrasp distance (m) back along the approach axis.
         ik_restarts: random IK restarts.
-        path_timeout: time limit (s) of the home → pregrasp search.
+        path_timeout: optional wall-clock limit (s) of the home → pregrasp search; ``None``
+            (the default) bounds it by RRT iterations only, so the result depends on the seed
+            alone, not on the machine's load.
         symmetric: accept the grasp turned by π about its approach axis (the hand is
             symmetric).
 
@@ -125,7 +127,8 @@ class ReachablePlanner:
         max_candidates: at most this many candidates are checked per call (paper: 3).
         require_path: require a collision-free path and approach, not only a verified IK.
         ik_restarts: random IK restarts per candidate.
-        path_timeout: time limit (s) of one home → pregrasp search.
+        path_timeout: optional wall-clock limit (s) of one home → pregrasp search; ``None``
+            (the default) bounds it by RRT iterations only (deterministic given ``seed``).
         symmetric: accept candidates turned by π about their approach axis (returned turned).
         stop_at_first: stop at the first reachable candidate (the clutter-removal harness
             executes only the first grasp); ``False`` checks all ``max_candidates``.
@@ -150,15 +153,16 @@ class ReachablePlanner:
     """
 
     def __init__(self, planner, arm: ArmSpec | None = None, *, max_candidates: int = 3,
-                 require_path: bool = True, ik_restarts: int = 8, path_timeout: float = 2.0,
+                 require_path: bool = True, ik_restarts: int = 8,
+                 path_timeout: float | None = None,
                  symmetric: bool = True, stop_at_first: bool = True, seed: int = 0) -> None:
         if not callable(getattr(planner, "plan", None)):
             raise TypeError(f"planner must have a plan(points, rng) method, got "
                             f"{type(planner).__name__}")
         if not (isinstance(max_candidates, int) and max_candidates >= 1):
             raise ValueError(f"max_candidates must be a positive int, got {max_candidates!r}")
-        if not (math.isfinite(path_timeout) and path_timeout > 0):
-            raise ValueError(f"path_timeout must be positive, got {path_timeout}")
+        if path_timeout is not None and not (math.isfinite(path_timeout) and path_timeout > 0):
+            raise ValueError(f"path_timeout must be positive or None, got {path_timeout}")
         self.planner = planner
         self.arm = panda_arm() if arm is None else arm
         self.name = f"{getattr(planner, 'name', 'planner')}+reach"

@@ -175,8 +175,7 @@ def test_real_grasp_posteriors_members_and_ensemble():
     from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
     from sbi_grasp.nets.ratio import RatioConfig, RatioEnsemble, RatioEnsembleConfig
 
-    occ_cfg = ConvONetConfig(c_dim=8, hidden_dim=16, plane_resolution=16, unet_depth=2,
-                             unet_start_filters=8, encoder_blocks=2, decoder_blocks=2)
+    occ_cfg = ConvONetConfig.tiny()
     occ = ConvOccupancyNet(occ_cfg, seed=0)
     member = RatioConfig.for_occupancy(occ_cfg, conv_channels=(4, 4, 4), hidden=(16, 16))
     ens = RatioEnsemble.from_config(RatioEnsembleConfig(member, n_members=2), seed=0)

@@ -20,8 +20,7 @@ from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig
 from sbi_grasp.nets.ratio import RatioConfig, RatioEnsemble, RatioEstimator
 
 torch.set_num_threads(1)
-OCC = ConvONetConfig(c_dim=8, hidden_dim=16, plane_resolution=16, unet_depth=2,
-                     unet_start_filters=8, encoder_blocks=2, decoder_blocks=2)
+OCC = ConvONetConfig.tiny()
 CFG = RatioConfig.for_occupancy(OCC, conv_channels=(4, 4, 4), crop_resolution=6, hidden=(64, 64))
 L = 0.3
 

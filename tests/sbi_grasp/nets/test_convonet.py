@@ -18,8 +18,7 @@ from sbi_grasp.nets.convonet import (
 )
 
 torch.set_num_threads(1)
-SMALL = ConvONetConfig(c_dim=8, hidden_dim=16, plane_resolution=16, unet_depth=3,
-                       unet_start_filters=8, encoder_blocks=3, decoder_blocks=3)
+SMALL = ConvONetConfig.tiny(unet_depth=3, encoder_blocks=3, decoder_blocks=3)
 
 
 def _cloud(gen: torch.Generator, *shape: int) -> torch.Tensor:

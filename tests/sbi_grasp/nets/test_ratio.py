@@ -17,8 +17,7 @@ from sbi_grasp.nets.ratio import (
 )
 
 torch.set_num_threads(1)
-OCC = ConvONetConfig(c_dim=8, hidden_dim=16, plane_resolution=16, unet_depth=2,
-                     unet_start_filters=8, encoder_blocks=2, decoder_blocks=2)
+OCC = ConvONetConfig.tiny()
 CFG6 = RatioConfig.for_occupancy(OCC, conv_channels=(4, 4, 4), hidden=(32, 32))
 CFG4 = RatioConfig.for_occupancy(OCC, dof=4, conv_channels=(4, 4, 4), hidden=(32, 32))
 

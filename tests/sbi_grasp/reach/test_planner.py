@@ -93,3 +93,19 @@ def test_bad_inputs():
         bad.close()
     with pytest.raises(TypeError, match="plan"):
         ReachablePlanner(object())
+
+
+def test_same_seed_same_trajectory_without_a_clock():
+    # The path search is bounded by iterations, not seconds: two planners with one seed give
+    # the same trajectory, and the default sets no wall-clock limit at all.
+    runs = []
+    for _ in range(2):
+        planner = ReachablePlanner(FunctionPlanner("fixed", lambda points, rng: REACHABLE[None]),
+                                   seed=7)
+        assert planner.path_timeout is None
+        try:
+            planner.plan(CLOUD, np.random.default_rng(0))
+            runs.append(planner.history[-1]["trajectory"])
+        finally:
+            planner.close()
+    np.testing.assert_array_equal(runs[0], runs[1])
