@@ -274,9 +274,9 @@ def _read_records(path: Path) -> dict[int, dict]:
 
 def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *,
               objects: str | None, scenes: int, seed: int, out: str | Path,
-              grasps: Sequence[int] | None = None, m_samples: int = 64, num_chains: int = 16,
-              warmup_steps: int = 30, num_steps: int = 4, members: bool = True,
-              control_truths: int = 4, levels: int = 51, n_boot: int = 1000,
+              grasps: Sequence[int] | None = None, m_samples: int = 32, num_chains: int = 32,
+              warmup_steps: int = 50, num_steps: int = 6, members: bool = True,
+              control_truths: int = 16, levels: int = 51, n_boot: int = 1000,
               rounds: Sequence[int] | None = None, progress: bool = True) -> dict[str, Any]:
     """Coverage of every round of a trained model (module docstring); resumable.
 
@@ -287,11 +287,15 @@ def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *
         scenes: fresh held-out scenes (``>= 1``).
         seed: fixes the scenes, the grasps and the samplers.
         out: output folder (created; rerun the same call to resume).
-        grasps: grasps per scene drawn from each round's proposal (default: 800 for p_0,
-            where successes are rare, 60 for later rounds).
+        grasps: grasps per scene drawn from each round's proposal (default: 4000 for p_0,
+            where successes are rare, 240 for later rounds): many truths per scene, since a
+            scene's samples serve all of its truths and the samplers cost more than the
+            simulation.
         m_samples: posterior samples per scene and variant.
         num_chains, warmup_steps, num_steps: GeodesicHMC settings of the posterior samples
-            (and of the control).
+            (and of the control). The default, as many chains as samples, keeps one draw per
+            chain after warm-up: the samples are then independent given the scene, and the
+            control lies on the diagonal; a few correlated draws per chain do not.
         members: also score every ensemble member alone.
         control_truths: exact p_0 truths per scene for the sampler control (0: no control).
         levels: credibility levels on [0, 1].
@@ -321,7 +325,7 @@ def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *
     bad = [t for t in rounds if not 0 <= t < n_rounds]
     if bad:
         raise ValueError(f"rounds {bad} are not in the model (it has rounds 0..{n_rounds - 1})")
-    grasps = list(grasps) if grasps is not None else [800] + [60] * (n_rounds - 1)
+    grasps = list(grasps) if grasps is not None else [4000] + [240] * (n_rounds - 1)
     if len(grasps) < n_rounds or any(g < 1 for g in grasps):
         raise ValueError(f"grasps must give a positive count for each of the {n_rounds} "
                          f"rounds, got {grasps}")

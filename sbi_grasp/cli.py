@@ -572,10 +572,13 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "rounds are kept in a folder beside it (eval.json: eval.rounds/), so "
                    "rerunning the command resumes (default: out/evaluate/<digest of the "
                    "settings>.json)")
+@click.option("--per-object", is_flag=True,
+              help="also print, per object name, how often each planner removed it of the "
+                   "times it was placed, and the objects never removed (always in the JSON)")
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, workers, out) -> None:
+             collision_check, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -614,6 +617,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         raise click.ClickException(str(err)) from err
     for line in format_table(summary):
         click.echo(line)
+    if per_object:
+        from sbi_grasp.evaluation import format_per_object
+
+        for line in format_per_object(summary):
+            click.echo(line)
     click.echo(f"written to {out} (rerun the command to resume or extend it)")
 
 
@@ -650,18 +658,19 @@ def report(run_dir, out, scene_index, seed) -> None:
               help="output folder (rerun the same command to resume)")
 @click.option("--grasps", default=None,
               help="grasps per scene drawn from each round's proposal, comma-separated "
-                   "(default 800 for p0, 60 for later rounds)")
-@click.option("--samples", "m_samples", type=click.IntRange(min=2), default=64,
+                   "(default 4000 for p0, 240 for later rounds)")
+@click.option("--samples", "m_samples", type=click.IntRange(min=2), default=32,
               show_default=True, help="posterior samples per scene and variant")
-@click.option("--chains", "num_chains", type=click.IntRange(min=1), default=16,
+@click.option("--chains", "num_chains", type=click.IntRange(min=1), default=32,
+              show_default=True, help="GeodesicHMC chains per scene and variant (as many as "
+                                      "--samples: one draw per chain after warm-up)")
+@click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=50,
               show_default=True)
-@click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=30,
-              show_default=True)
-@click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=4,
+@click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=6,
               show_default=True)
 @click.option("--members/--no-members", default=True, show_default=True,
               help="also score every ensemble member alone")
-@click.option("--control-truths", type=click.IntRange(min=0), default=4, show_default=True,
+@click.option("--control-truths", type=click.IntRange(min=0), default=16, show_default=True,
               help="exact p0 truths per scene for the sampler control (0: none)")
 def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, num_chains,
               warmup_steps, num_steps, members, control_truths) -> None:

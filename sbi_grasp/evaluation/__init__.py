@@ -29,12 +29,19 @@ from sbi_grasp.evaluation.protocol import (
 from sbi_grasp.evaluation.runner import (
     Variant,
     default_out,
+    format_per_object,
     format_table,
+    per_object_removal,
     run_evaluation,
     run_stamp,
     summarize,
 )
-from sbi_grasp.evaluation.stats import Interval, paired_ratio_difference, ratio_interval
+from sbi_grasp.evaluation.stats import (
+    Interval,
+    binomial_interval,
+    paired_ratio_difference,
+    ratio_interval,
+)
 from sbi_grasp.evaluation.store import ConfigMismatchError, RoundStore, store_folder
 
 __all__ = [
@@ -42,7 +49,7 @@ __all__ = [
     "RoundRecord", "SeedResult", "RoundStreams", "summarize_rounds", "run_round",
     "clutter_removal", "STOP_REASONS", "SCENARIOS", "DYNAMICS", "PLANNER_ERROR", "OraclePlanner",
     "oracle_candidates", "Variant", "run_evaluation", "run_stamp", "default_out", "summarize",
-    "format_table", "Interval",
-    "ratio_interval", "paired_ratio_difference", "RoundStore", "ConfigMismatchError",
-    "store_folder",
+    "format_table", "per_object_removal", "format_per_object", "Interval",
+    "ratio_interval", "binomial_interval", "paired_ratio_difference", "RoundStore",
+    "ConfigMismatchError", "store_folder",
 ]

@@ -28,10 +28,15 @@ from sbi_grasp.evaluation.protocol import (
     RoundStreams,
     run_round,
 )
-from sbi_grasp.evaluation.stats import paired_ratio_difference, ratio_interval
+from sbi_grasp.evaluation.stats import (
+    binomial_interval,
+    paired_ratio_difference,
+    ratio_interval,
+)
 from sbi_grasp.evaluation.store import RoundStore, store_folder
 
-__all__ = ["Variant", "run_evaluation", "run_stamp", "default_out", "summarize", "format_table"]
+__all__ = ["Variant", "run_evaluation", "run_stamp", "default_out", "summarize", "format_table",
+           "per_object_removal", "format_per_object"]
 
 PlannerFactory = Callable[["Variant"], Any]
 
@@ -226,6 +231,49 @@ def _counts(rounds: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
             "placed": np.array([d["placed"] for d in rounds], float)}
 
 
+def per_object_removal(rounds: Sequence[dict[str, Any]], *, level: float = 0.95
+                       ) -> dict[str, Any]:
+    """How often each object (by name) was placed and removed over ``rounds``.
+
+    A round's ``objects`` lists the placed objects (a name twice if it was placed twice); an
+    object is removed when a successful attempt lifted it. Rates are in percent with the exact
+    binomial interval over the placements. Rounds recorded without ``objects`` give no
+    per-object figures: the result says how many, and ``objects`` is ``None``.
+
+    Returns:
+        ``{"rounds", "objects": {name: {"placed", "removed", "rate"}}, "never_removed"}``
+        (objects sorted by name, ``never_removed`` the names placed but never removed), or
+        ``{"rounds", "objects": None, "never_removed": None, "unavailable"}``.
+
+    Raises:
+        ValueError: a round says an object was lifted more often than it was placed.
+    """
+    unnamed = sum("objects" not in d for d in rounds)
+    if unnamed:
+        return {"rounds": len(rounds), "objects": None, "never_removed": None,
+                "unavailable": f"{unnamed} of {len(rounds)} rounds were recorded without the "
+                               "placed objects' names; rerun them with --out to a new file"}
+    placed: Counter[str] = Counter()
+    removed: Counter[str] = Counter()
+    for d in rounds:
+        here = Counter(str(o) for o in d["objects"])
+        lifted = Counter(str(a["lifted"]) for a in d["attempts"]
+                         if a["outcome"] == "success" and a.get("lifted") is not None)
+        extra = lifted - here
+        if extra:
+            raise ValueError(
+                f"round {d.get('round')} of seed {d.get('seed')} ({d.get('variant')}) lifted "
+                f"{dict(extra)} more often than it placed them; the record is inconsistent")
+        placed.update(here)
+        removed.update(lifted)
+    objects = {name: {"placed": placed[name], "removed": removed[name],
+                      "rate": binomial_interval(removed[name], placed[name], level=level)
+                      .scaled(100).to_dict()}
+               for name in sorted(placed)}
+    return {"rounds": len(rounds), "objects": objects,
+            "never_removed": [n for n, o in objects.items() if o["removed"] == 0]}
+
+
 def summarize(variants: Sequence[Variant], config: ClutterConfig, seeds: Sequence[int],
               records: dict[tuple[str, int, int], dict[str, Any]], *,
               extra: dict[str, Any] | None = None, resamples: int = 2000,
@@ -265,6 +313,7 @@ def summarize(variants: Sequence[Variant], config: ClutterConfig, seeds: Sequenc
                     "dr_difference": paired_ratio_difference(
                         a["removed"], a["placed"], b["removed"], b["placed"],
                         level=level, resamples=resamples).scaled(100).to_dict()}
+            entry["per_object"] = per_object_removal(rounds, level=level)
             attempts = [a for d in rounds for a in d["attempts"]]
             times = [a["plan_seconds"] for a in attempts]
             entry["plan_seconds_median"] = float(np.median(times)) if times else None
@@ -328,3 +377,40 @@ def format_table(summary: dict[str, Any]) -> list[str]:
         f"{cfg['dynamics']}, contact rule {summary['contact_rule']}; 95 % percentile bootstrap "
         f"over rounds, differences paired against {ref})")
     return lines
+
+
+def format_per_object(summary: dict[str, Any]) -> list[str]:
+    """The per-object table: per object name, removed/placed of every variant, then the
+    never-removed objects of each variant (rates over the placements, see
+    :func:`per_object_removal`)."""
+    results = summary["results"]
+    tables = {key: r.get("per_object") for key, r in results.items()}
+    lines = []
+    for key, t in tables.items():
+        if t is not None and t["objects"] is None:
+            lines.append(f"{key}: no per-object figures ({t['unavailable']})")
+    named = {key: t["objects"] for key, t in tables.items() if t and t["objects"] is not None}
+    if not named:
+        return lines or ["no finished rounds"]
+    names = sorted({n for t in named.values() for n in t})
+    width = max(len("object"), *(len(n) for n in names))
+    cols = {key: max(len(key), 17) for key in named}
+    lines.append(f"{'object':<{width}}  " + "  ".join(f"{k:>{cols[k]}}" for k in named))
+    for n in names:
+        cells = []
+        for key, t in named.items():
+            o = t.get(n)
+            cells.append(f"{'—' if o is None else _rate_cell(o):>{cols[key]}}")
+        lines.append(f"{n:<{width}}  " + "  ".join(cells))
+    lines.append("(removed/placed and removal rate in %, per object name; placements pooled "
+                 "over rounds)")
+    for key, t in tables.items():
+        if t is not None and t["never_removed"] is not None:
+            never = ", ".join(t["never_removed"]) or "none"
+            lines.append(f"never removed by {key} ({len(t['never_removed'])} of "
+                         f"{len(t['objects'])}): {never}")
+    return lines
+
+
+def _rate_cell(o: dict[str, Any]) -> str:
+    return f"{o['removed']}/{o['placed']} {o['rate']['estimate']:5.1f}"

@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Interval", "bootstrap_indices", "ratio_interval", "paired_ratio_difference"]
+__all__ = ["Interval", "bootstrap_indices", "ratio_interval", "paired_ratio_difference",
+           "binomial_interval"]
 
 
 @dataclass(frozen=True)
@@ -101,3 +102,23 @@ def paired_ratio_difference(num: Sequence[float], den: Sequence[float],
                 - (c.sum() / d.sum() if d.sum() > 0 else 0.0))
     idx = bootstrap_indices(len(a), resamples, seed)
     return _interval(estimate, _ratios(a, b, idx) - _ratios(c, d, idx), level)
+
+
+def binomial_interval(successes: int, trials: int, *, level: float = 0.95) -> Interval:
+    """``successes / trials`` with the exact (Clopper–Pearson) binomial interval.
+
+    For small counts, where a bootstrap collapses (0 of 6 resamples to 0 of 6 every time):
+    the per-object removal rates. The trials are taken as independent.
+    """
+    from scipy.stats import beta
+
+    if not 0 < level < 1:
+        raise ValueError(f"level must lie in (0, 1), got {level}")
+    if trials < 1 or not 0 <= successes <= trials:
+        raise ValueError(f"need 0 <= successes <= trials and trials >= 1, got {successes} of "
+                         f"{trials}")
+    tail = (1 - level) / 2
+    low = float(beta.ppf(tail, successes, trials - successes + 1)) if successes else 0.0
+    high = (float(beta.ppf(1 - tail, successes + 1, trials - successes))
+            if successes < trials else 1.0)
+    return Interval(successes / trials, low, high, float(level))
