@@ -30,7 +30,10 @@ intended for planning and is *not* what coverage tests.) Successful grasps drawn
 4. coverage curves with 95 % intervals from a bootstrap over scenes (truths of one scene are
    not independent); scenes are weighted by their number of truths (every truth counts once:
    the expectation over successful grasps, in which a scene weighs by its success rate); the
-   equal-weight-per-scene curve is stored beside it (``scene_weighted``).
+   equal-weight-per-scene curve is stored beside it (``scene_weighted``). Beside the pointwise
+   band (each level alone at 95 %) a simultaneous band holds the whole curve at 95 %
+   (:func:`simultaneous_band`): "the diagonal lies within the band at every level" is a test
+   of the simultaneous band; an exact sampler leaves the pointwise band at some level often.
 
 Everything is written under ``out``: the datasets (``data/p<t>/``, resumable shard by shard),
 one record per finished scene (``scenes/round-<t>.jsonl``, so a killed run resumes), then
@@ -41,6 +44,7 @@ one record per finished scene (``scenes/round-<t>.jsonl``, so a killed run resum
     {"rounds": [{"round": t, "truths": n, "scenes": s,
                  "ensemble": {"levels", "coverage", "signed_area", "band_low", "band_high",
                               "max_below", "scene_weighted": {...}},
+                              "simultaneous_band": {"low", "high", "q", "diagonal_outside"},
                  "members": [{"signed_area", ...}, ...],
                  "control": {...}}],
      "settings": {...}, "weighting": "..."}
@@ -61,8 +65,8 @@ import torch
 
 from diagnostics.coverage import bootstrap_coverage, coverage_contributions, coverage_summary
 
-__all__ = ["ModelProposal", "calibrate", "summarise_round", "plot_coverage_rounds",
-           "COVERAGE_FILE", "WEIGHTING"]
+__all__ = ["ModelProposal", "calibrate", "summarise_round", "simultaneous_band",
+           "plot_coverage_rounds", "COVERAGE_FILE", "WEIGHTING"]
 
 COVERAGE_FILE = "coverage.json"
 
@@ -167,6 +171,40 @@ def _scene_record(i: int, points, truths: np.ndarray, trained, t: int, settings:
     return rec
 
 
+def simultaneous_band(terms: np.ndarray, groups: np.ndarray, levels: np.ndarray, *,
+                      n_boot: int = 1000, confidence: float = 0.95,
+                      rng: np.random.Generator | None = None) -> dict[str, Any]:
+    """A band that holds the whole truth-weighted coverage curve at ``confidence``.
+
+    The pointwise band of :func:`~diagnostics.coverage.bootstrap_coverage` holds each level
+    at 95 %; over ~50 correlated levels an exact sampler's curve leaves it somewhere far more
+    often than 5 % of the time. This one is the studentised maximum over the inner levels of
+    a bootstrap over scenes: ``coverage ± q·sd``, with ``q`` the ``confidence`` quantile of
+    ``max_level |replicate − coverage| / sd``.
+
+    Returns:
+        ``{"low", "high", "q"}`` (``low``/``high`` of shape ``(L,)``).
+    """
+    rng = rng or np.random.default_rng(0)
+    labels, inverse = np.unique(groups, return_inverse=True)
+    sums = np.zeros((len(labels), terms.shape[1]))
+    np.add.at(sums, inverse, terms)
+    counts = np.bincount(inverse, minlength=len(labels)).astype(np.float64)
+    full = sums.sum(0) / counts.sum()
+    reps = np.empty((n_boot, terms.shape[1]))
+    for b in range(n_boot):
+        idx = rng.integers(0, len(labels), len(labels))
+        reps[b] = sums[idx].sum(0) / counts[idx].sum()
+    sd = reps.std(0)
+    inner = (levels > 0) & (levels < 1) & (sd > 0)
+    if not inner.any():
+        return {"low": full.tolist(), "high": full.tolist(), "q": 0.0}
+    stat = (np.abs(reps[:, inner] - full[inner]) / sd[inner]).max(1)
+    q = float(np.quantile(stat, confidence))
+    return {"low": np.clip(full - q * sd, 0, 1).tolist(),
+            "high": np.clip(full + q * sd, 0, 1).tolist(), "q": q}
+
+
 def _curve(records: Sequence[Mapping], key: str, variant: str | None, levels: np.ndarray,
            n_boot: int, seed: int) -> dict[str, Any] | None:
     terms, groups = [], []
@@ -196,6 +234,12 @@ def _curve(records: Sequence[Mapping], key: str, variant: str | None, levels: np
                  "diagonal_outside_band": levels[outside].tolist(),
                  "summary": summ}
         if weighting == "truth":
+            sim = simultaneous_band(terms, np.asarray(groups), levels, n_boot=n_boot,
+                                    rng=np.random.default_rng(seed + 1))
+            lo, hi = np.asarray(sim["low"]), np.asarray(sim["high"])
+            entry["simultaneous_band"] = {
+                "low": sim["low"], "high": sim["high"], "q": sim["q"],
+                "diagonal_outside": levels[inner & ((levels < lo) | (levels > hi))].tolist()}
             out.update(entry)
         else:
             out["scene_weighted"] = entry
@@ -294,8 +338,8 @@ def calibrate(model_dir: str | Path | None = None, model: str = "packed_6dof", *
         m_samples: posterior samples per scene and variant.
         num_chains, warmup_steps, num_steps: GeodesicHMC settings of the posterior samples
             (and of the control). The default, as many chains as samples, keeps one draw per
-            chain after warm-up: the samples are then independent given the scene, and the
-            control lies on the diagonal; a few correlated draws per chain do not.
+            chain after warm-up, so the samples of a scene are independent of each other
+            (several draws of one chain are correlated).
         members: also score every ensemble member alone.
         control_truths: exact p_0 truths per scene for the sampler control (0: no control).
         levels: credibility levels on [0, 1].

@@ -698,13 +698,16 @@ def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, n
         line = f"round {r['round']}: {r['truths']} truths in {r['scenes_with_truths']} scenes"
         if e:
             members_area = [m["signed_area"] for m in r["members"] if m]
-            line += (f"; ensemble signed area {e['signed_area']:+.3f} (band outside the "
-                     f"diagonal at {len(e['diagonal_outside_band'])} levels)")
+            line += (f"; ensemble signed area {e['signed_area']:+.3f} (diagonal outside the "
+                     f"pointwise band at {len(e['diagonal_outside_band'])} levels, the "
+                     f"simultaneous band at "
+                     f"{len(e['simultaneous_band']['diagonal_outside'])})")
             if members_area:
                 line += f"; members' mean {np.mean(members_area):+.3f}"
         if c:
             line += (f"; sampler control {c['signed_area']:+.3f} (outside at "
-                     f"{len(c['diagonal_outside_band'])} levels)")
+                     f"{len(c['diagonal_outside_band'])} / "
+                     f"{len(c['simultaneous_band']['diagonal_outside'])} levels)")
         click.echo(line)
     click.echo(f"written to {out}/coverage.json and coverage.png")
 

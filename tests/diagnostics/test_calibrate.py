@@ -90,3 +90,27 @@ def test_calibrate_command_writes_coverage_and_resumes(smoke_run, tmp_path):
     assert json.loads((out / "coverage.json").read_text())["rounds"] == result["rounds"]
     changed = runner.invoke(main, [*args[:-1], "4"])
     assert changed.exit_code != 0 and "other settings" in changed.output
+
+
+def test_simultaneous_band_is_wider_than_pointwise_and_holds_exact_curves():
+    # 30 exact repeats of 40 scenes x 10 truths: a 95 % band for the whole curve is left
+    # in about 5 % of them (binomial: more than 6 of 30 has probability < 0.2 %), while the
+    # pointwise band, wider nowhere, is left at least as often.
+    from diagnostics.calibrate import simultaneous_band
+
+    levels = np.linspace(0, 1, 51)
+    inner = (levels > 0) & (levels < 1)
+    rng = np.random.default_rng(2)
+    left_sim = left_pw = 0
+    for _ in range(30):
+        groups = np.repeat(np.arange(40), 10)
+        terms = _terms_from_levels(rng.uniform(size=400), levels)
+        sim = simultaneous_band(terms, groups, levels, n_boot=300, rng=rng)
+        pw = bootstrap_coverage(terms, groups, n_boot=300, rng=rng)
+        lo, hi = np.asarray(sim["low"]), np.asarray(sim["high"])
+        assert np.all(lo[inner] <= pw["low"][inner] + 0.01)
+        assert np.all(hi[inner] >= pw["high"][inner] - 0.01)
+        left_sim += bool(np.any(inner & ((levels < lo) | (levels > hi))))
+        left_pw += bool(np.any(inner & ((levels < pw["low"]) | (levels > pw["high"]))))
+    assert left_sim <= 6
+    assert left_pw >= left_sim
