@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import tempfile
 import time
 import warnings
@@ -39,16 +38,11 @@ def make_proposal(name: str, model: str, tmp: Path):
 
     if name in ("uniform", "topdown"):
         return proposal_from_name(name)
-    from inference.models_store import shipped_model_dir
+    from inference.models_store import model_networks_to_run, shipped_model_dir
     from inference.snre import PRESETS, RunProposal, SNREConfig
 
     t = int(name[1:])
-    src = shipped_model_dir(model)
-    (tmp / "occupancy").mkdir(parents=True)
-    shutil.copy(src / "occupancy.pt", tmp / "occupancy" / "net.pt")
-    for k in range(t):
-        (tmp / f"round-{k}").mkdir()
-        shutil.copy(src / f"ratio-{k}.pt", tmp / f"round-{k}" / "ratio.pt")
+    model_networks_to_run(shipped_model_dir(model), tmp, t)
     return RunProposal(tmp, t, SNREConfig(**{**PRESETS["default"], "model": model}))
 
 

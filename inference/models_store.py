@@ -21,7 +21,8 @@ import torch
 
 from inference.posterior import GraspPosterior, load_model_module
 
-__all__ = ["TrainedModel", "load_trained", "export_run", "shipped_model_dir", "SHIPPED"]
+__all__ = ["TrainedModel", "load_trained", "export_run", "model_networks_to_run",
+           "shipped_model_dir", "SHIPPED"]
 
 SHIPPED = ("packed_6dof", "packed_6dof_topdown", "topdown_4dof")
 
@@ -108,6 +109,19 @@ def _portable_input(value: str | None, run_dir: Path) -> str | None:
         return "<run>/" + str(path.resolve().relative_to(run_dir.resolve()))
     except ValueError:
         return value
+
+
+def model_networks_to_run(model_dir: str | Path, run_dir: str | Path, rounds: int) -> Path:
+    """The inverse of :func:`export_run` for the networks: lay out a model folder's occupancy
+    network and first ``rounds`` ratio ensembles as a run directory (``occupancy/net.pt``,
+    ``round-<t>/ratio.pt``), which is what :class:`inference.snre.RunProposal` reads."""
+    src, root = Path(model_dir), Path(run_dir)
+    (root / "occupancy").mkdir(parents=True)
+    shutil.copy(src / "occupancy.pt", root / "occupancy" / "net.pt")
+    for t in range(rounds):
+        (root / f"round-{t}").mkdir()
+        shutil.copy(src / f"ratio-{t}.pt", root / f"round-{t}" / "ratio.pt")
+    return root
 
 
 def export_run(run_dir: str | Path, dest: str | Path, info: dict[str, Any] | None = None) -> Path:

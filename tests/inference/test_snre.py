@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from inference.models_store import shipped_model_dir
+from inference.models_store import model_networks_to_run, shipped_model_dir
 from inference.snre import PRESETS, RunProposal, SNREConfig, load_run, run_snre
 
 
@@ -74,13 +74,7 @@ def test_bad_settings():
 
 def _run_dir_of_shipped(root, model: str, rounds: int):
     """A run directory holding a shipped model's networks: what :class:`RunProposal` reads."""
-    src = shipped_model_dir(model)
-    (root / "occupancy").mkdir(parents=True)
-    shutil.copy(src / "occupancy.pt", root / "occupancy" / "net.pt")
-    for t in range(rounds):
-        (root / f"round-{t}").mkdir()
-        shutil.copy(src / f"ratio-{t}.pt", root / f"round-{t}" / "ratio.pt")
-    return root
+    return model_networks_to_run(shipped_model_dir(model), root, rounds)
 
 
 @pytest.mark.slow
