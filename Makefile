@@ -24,24 +24,26 @@ bench: $(STAMP)
 
 # The three shipped models, rebuilt from scratch (hours on 2 cores; see BENCHMARKS.md). Each
 # `train` is resumable: rerun `make models` after a kill and it goes on from the last finished
-# step. Inputs: the VGN packed object set (named data set, $(VGN)/packed) and this repository.
-# The 6-DoF run's occupancy network is reused by the other two (the paper trains it once).
+# step. Inputs: VGN's pile/train object set (a named data set, $(VGN)/pile; its `train` split
+# leaves out the 38 committed held-out objects, sbi_grasp/assets/splits/pile_heldout.txt) in
+# packed and pile scenes alternately (--scenario mixed), and this repository. The 6-DoF run's
+# occupancy network is reused by the other two (the paper trains it once).
 VGN ?= ../shared/assets/vgn
 MODELS_RUNS ?= runs/models
+MODELS_OBJECTS ?= $(VGN)/pile
 SHIPPED := sbi_grasp/assets/models
+TRAIN = $(BIN)/sbi-grasp train --preset default --objects $(MODELS_OBJECTS) --scenario mixed \
+	--workers 2
 EXPORT = $(BIN)/python -c 'import sys; from inference.models_store import export_run; \
 	export_run(sys.argv[1], sys.argv[2], {"trained_with": sys.argv[3]})'
 
 models: $(STAMP)
-	$(BIN)/sbi-grasp train --preset default --rounds 2 --model packed_6dof \
-		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/packed_6dof
+	$(TRAIN) --rounds 2 --model packed_6dof --run-dir $(MODELS_RUNS)/packed_6dof
 	$(EXPORT) $(MODELS_RUNS)/packed_6dof $(SHIPPED)/packed_6dof "make models"
-	$(BIN)/sbi-grasp train --preset default --rounds 1 --model packed_6dof_topdown \
-		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/packed_6dof_topdown \
+	$(TRAIN) --rounds 1 --model packed_6dof_topdown --run-dir $(MODELS_RUNS)/packed_6dof_topdown \
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
 	$(EXPORT) $(MODELS_RUNS)/packed_6dof_topdown $(SHIPPED)/packed_6dof_topdown "make models"
-	$(BIN)/sbi-grasp train --preset default --rounds 1 --model topdown_4dof \
-		--objects $(VGN)/packed --workers 2 --run-dir $(MODELS_RUNS)/topdown_4dof \
+	$(TRAIN) --rounds 1 --model topdown_4dof --run-dir $(MODELS_RUNS)/topdown_4dof \
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
 	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(SHIPPED)/topdown_4dof "make models"
 

@@ -12,7 +12,10 @@ GeodesicHMC transitions (which refine locally) keeps every chain exact, and the 
 across modes at a rate set by :math:`K` times the relative effective sample size of
 :math:`R` under :math:`p_0`.
 
-Every chain gets its own candidates, so the chains stay independent (R-hat assumes it).
+Every chain gets its own candidates, so the chains stay independent (R-hat assumes it). The
+candidates do not depend on the chains' states, so those of many moves are drawn, and their
+ratios evaluated, in one batch (up to :data:`CANDIDATE_BATCH` points): a p_0 draw costs a tenth
+as much in a batch of 25,000 as in one of 600, and the candidates are most of a run's time.
 """
 
 from __future__ import annotations
@@ -24,7 +27,10 @@ import torch
 
 from inference.hmc import GeodesicHMC
 
-__all__ = ["sample_with_global_moves"]
+__all__ = ["sample_with_global_moves", "CANDIDATE_BATCH"]
+
+#: The most candidates drawn (and scored) in one batch.
+CANDIDATE_BATCH = 32768
 
 
 def _log_ratio(post, x: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
@@ -68,13 +74,21 @@ def sample_with_global_moves(post, num_samples: int, *, num_chains: int, warmup_
     kept: dict[str, list[torch.Tensor]] = {"x": [], "q": []}
     moved, moves = 0, 0
     c = num_chains
-    for i in range(warmup_steps + num_samples):
+    total = warmup_steps + num_samples
+    per_move = c * (candidates - 1)
+    block = max(1, CANDIDATE_BATCH // max(per_move, 1))
+    for i in range(total):
         params = kernel.sample(params)
         if candidates > 1:
+            if i % block == 0:  # the candidates of the next `block` moves, drawn together
+                nb = min(block, total - i)
+                pool = post.sample_prior(nb * per_move, seed=int(seed) * 1009 + i + 7)
+                pool_lw = _log_ratio(post, pool["x"], pool["q"])
+            j = (i % block) * per_move
+            fresh = {k: v[j:j + per_move] for k, v in pool.items()}
             cur = kernel.constrain(params)
-            fresh = post.sample_prior(c * (candidates - 1), seed=int(seed) * 1009 + i + 7)
             lw_cur = _log_ratio(post, cur["x"], cur["q"])
-            lw_new = _log_ratio(post, fresh["x"], fresh["q"]).reshape(c, candidates - 1)
+            lw_new = pool_lw[j:j + per_move].reshape(c, candidates - 1)
             lw = torch.cat([lw_cur[:, None], lw_new], 1)
             u = torch.rand(lw.shape, generator=gen, dtype=torch.float64).clamp_min(1e-300)
             pick = torch.argmax(lw - torch.log(-torch.log(u)), 1)

@@ -92,9 +92,10 @@ class SNREConfig:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
         if self.loss not in ("nre", "bnre"):
             raise ValueError(f"loss must be 'nre' or 'bnre', got {self.loss!r}")
-        from sbi_grasp.sim.scene import check_friction_prior
+        from sbi_grasp.sim.scene import check_data_scenario, check_friction_prior
 
         check_friction_prior(self.friction_prior)
+        check_data_scenario(self.scenario)
         load_model_module(self.model)
 
     def to_dict(self) -> dict[str, Any]:

@@ -129,8 +129,9 @@ def main(threads: int, device: str) -> None:
               help="uniform occupancy queries per scene")
 @click.option("--occupancy-surface", type=click.IntRange(min=0), default=2048, show_default=True,
               help="near-surface occupancy queries per scene")
-@click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
-              show_default=True, help="scene layout: packed upright objects or a dropped pile")
+@click.option("--scenario", type=click.Choice(["packed", "pile", "mixed"]), default="packed",
+              show_default=True, help="scene layout: packed upright objects, a dropped pile, or "
+                                      "mixed (packed and pile scenes alternate)")
 @click.option("--friction-prior", type=click.Choice(["robust", "paper"]), default="robust",
               show_default=True,
               help="range of the objects' friction: robust U(0.5, 2), which covers the "
@@ -222,8 +223,9 @@ def demo(out, seed, objects, gui, save_view, planner, model_dir) -> None:
                    "or host:port)")
 @click.option("--occupancy-from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="reuse a trained occupancy network checkpoint instead of training one")
-@click.option("--scenario", type=click.Choice(["packed", "pile"]), default="packed",
-              show_default=True, help="scene layout of the simulated training data")
+@click.option("--scenario", type=click.Choice(["packed", "pile", "mixed"]), default="packed",
+              show_default=True, help="scene layout of the simulated training data: packed, "
+                                      "pile, or mixed (packed and pile scenes alternate)")
 @click.option("--friction-prior", type=click.Choice(["robust", "paper"]), default=None,
               help="range of the objects' friction: robust U(0.5, 2) or the paper's U(1, 2) "
                    "(default: the preset's, robust for default and paper)")

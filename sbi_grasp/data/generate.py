@@ -57,7 +57,9 @@ class SimulationConfig:
         occupancy_uniform, occupancy_surface: occupancy queries per scene.
         scenes_per_shard: scenes in each shard file.
         depth_noise: ``dex`` (GIGA's model) or ``none``.
-        scenario: scene layout, ``packed`` or ``pile`` (:func:`sbi_grasp.sim.scene.build_scene`).
+        scenario: scene layout, ``packed`` or ``pile`` (:func:`sbi_grasp.sim.scene.build_scene`),
+            or ``mixed``: packed and pile scenes alternate
+            (:func:`~sbi_grasp.sim.scene.scene_scenario`).
         friction_prior: range of the objects' friction μ, ``robust`` U(0.5, 2) or ``paper``
             U(1, 2) (:data:`sbi_grasp.sim.scene.FRICTION_PRIORS`).
     """
@@ -87,11 +89,11 @@ class SimulationConfig:
             raise ValueError(f"n_objects must be ≥ 1 or None, got {self.n_objects}")
         if self.depth_noise not in ("dex", "none"):
             raise ValueError(f"depth_noise must be 'dex' or 'none', got {self.depth_noise!r}")
-        from sbi_grasp.sim.scene import check_friction_prior, check_scenario
+        from sbi_grasp.sim.scene import check_data_scenario, check_friction_prior
         from sbi_grasp.sim.splits import check_split
 
         check_split(self.split)
-        check_scenario(self.scenario)
+        check_data_scenario(self.scenario)
         check_friction_prior(self.friction_prior)
 
     @property
@@ -131,15 +133,17 @@ class SceneSimulator:
     def close(self) -> None:
         self.world.close()
 
-    def observe(self, rng: np.random.Generator):
-        """Build a scene and observe it: returns ``(scene, points, T_world_cam)``."""
+    def observe(self, rng: np.random.Generator, index: int = 0):
+        """Build scene ``index`` from ``rng`` and observe it: ``(scene, points, T_world_cam)``.
+
+        ``index`` only chooses the layout of a ``mixed`` dataset."""
         from sbi_grasp.perception import point_cloud
         from sbi_grasp.sim.camera import render_depth, sample_viewpoint
-        from sbi_grasp.sim.scene import build_scene
+        from sbi_grasp.sim.scene import build_scene, scene_scenario
 
         self.world.reset()
         scene = build_scene(self.world, self.objects, rng, n_objects=self.config.n_objects,
-                            scenario=self.config.scenario,
+                            scenario=scene_scenario(self.config.scenario, index),
                             friction_prior=self.config.friction_prior)
         T_world_cam = sample_viewpoint(rng)
         depth = render_depth(self.world, self.intrinsics, T_world_cam)
@@ -155,7 +159,7 @@ class SceneSimulator:
         for attempt in range(_MAX_SCENE_RETRIES):
             rng = scene_rng(cfg.seed, index, attempt)
             try:
-                scene, points, T_world_cam = self.observe(rng)
+                scene, points, T_world_cam = self.observe(rng, index)
             except EmptyCloudError:  # no object in view (or none placed): redraw the scene
                 continue
             break

@@ -97,6 +97,9 @@ __all__ = [
     "PILE_BOX_INNER_WIDTH",
     "PILE_DROP_STEPS",
     "check_scenario",
+    "DATA_SCENARIOS",
+    "check_data_scenario",
+    "scene_scenario",
     "pile_scale_range",
     "DYNAMICS",
     "VGN_DYNAMICS",
@@ -126,6 +129,9 @@ PLACEMENT_HALF_WIDTH = 0.07
 DEFAULT_PLACEMENT_ATTEMPTS = 12
 #: The scene layouts :func:`build_scene` can draw.
 SCENARIOS = ("packed", "pile")
+#: The layouts of a simulated dataset: one of :data:`SCENARIOS` for every scene, or ``mixed``
+#: (:func:`scene_scenario`: packed and pile scenes alternate by scene index).
+DATA_SCENARIOS = SCENARIOS + ("mixed",)
 #: VGN's per-placement scale factor range for pile scenes.
 VGN_PILE_SCALE = (0.8, 1.0)
 #: Inner width (m) of the open box pile objects are dropped into (VGN's box at scale 1.3).
@@ -470,6 +476,28 @@ def check_friction_prior(name: object) -> str:
         raise ValueError(f"unknown friction prior {name!r}; choose one of "
                          f"{', '.join(FRICTION_PRIORS)}")
     return name
+
+
+def check_data_scenario(scenario: object) -> str:
+    """``scenario`` if it names a dataset layout (:data:`DATA_SCENARIOS`), else a ValueError."""
+    if not isinstance(scenario, str) or scenario not in DATA_SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose one of "
+                         f"{', '.join(DATA_SCENARIOS)}")
+    return scenario
+
+
+def scene_scenario(scenario: str, index: int) -> str:
+    """The layout of scene ``index`` of a dataset of layout ``scenario``.
+
+    ``mixed`` makes even-indexed scenes packed and odd-indexed ones pile scenes, so any run of
+    consecutive scenes (a shard, a round) holds both in equal shares, and the choice does not draw
+    from the scene's random stream (scene ``i`` of a mixed dataset is scene ``i`` of the packed or
+    the pile dataset with the same seed).
+    """
+    check_data_scenario(scenario)
+    if scenario != "mixed":
+        return scenario
+    return "pile" if int(index) % 2 else "packed"
 
 
 def check_scenario(scenario: object) -> str:

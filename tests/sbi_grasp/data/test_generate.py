@@ -185,3 +185,24 @@ def test_an_empty_view_redraws_the_scene_and_other_errors_propagate(monkeypatch)
             sim.simulate_scene(0)
     finally:
         sim.close()
+
+
+def test_mixed_datasets_alternate_packed_and_pile_scenes_of_the_same_streams():
+    cfg = dict(TINY, scenes=2, seed=11, n_objects=2)
+    mixed = SceneSimulator(SimulationConfig(**cfg, scenario="mixed"))
+    pile = SceneSimulator(SimulationConfig(**cfg, scenario="pile"))
+    try:
+        records = [mixed.simulate_scene(i) for i in range(2)]
+        pile_1 = pile.simulate_scene(1)
+    finally:
+        mixed.close()
+        pile.close()
+    assert [json.loads(r["latent"])["scenario"] for r in records] == ["packed", "pile"]
+    # scene 1 of the mixed set is scene 1 of the pile set: the layout draws nothing
+    assert records[1]["latent"] == pile_1["latent"]
+    np.testing.assert_array_equal(records[1]["success"], pile_1["success"])
+
+
+def test_unknown_dataset_scenario_is_refused():
+    with pytest.raises(ValueError, match="unknown scenario 'heap'"):
+        SimulationConfig(scenario="heap")
