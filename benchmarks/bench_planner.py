@@ -16,15 +16,27 @@ or the embedded set), the same for every mode. Modes:
   default, one change at a time;
 * ``--first-plan N``: N fresh processes per side (with ``--compare DIR``, a checkout, also
   that side; then no side-by-side run), each timing its first and its next three plans after
-  loading a model.
+  loading a model;
+* ``--profile``: one thread, one process; where the time of a default plan goes (encoding,
+  candidates, ranking, the steps and, inside the steps, the density's forward pass, the ratio's
+  and the prior's share of it, the backward pass and the optimiser), from timers wrapped round
+  the package's functions for the duration of the run, median over the clouds after one
+  untimed plan. Then, on the last cloud's 20 best candidates, the ratio's and the prior's
+  forward and forward + backward alone (median of 50); with ``--compile`` also the ratio's
+  forward + backward through ``torch.compile`` (its compilation time apart); with ``--paper``
+  the plans use the paper's MAP settings (the first row of ``--levers``) instead of the
+  default.
+
+Two checkouts against each other: ``benchmarks/bench_side_by_side.py``.
 
     python benchmarks/bench_planner.py [--scenes 10] [--compare DIR] [--levers]
-        [--first-plan 3] [--models packed_6dof ...]
+        [--first-plan 3] [--profile [--compile] [--paper]] [--models packed_6dof ...]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -237,6 +249,187 @@ def first_plan(pcs: list[np.ndarray], baseline: str | None, runs: int, model: st
         print(f"{name:<40} {first:8.3f} {later:8.3f} {first - later:14.3f}")
 
 
+class _Timers:
+    """Seconds spent in wrapped functions, by the path of wrapped calls they ran under, e.g.
+    ``("steps", "log joint, trace-free", "ratio forward")``."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[tuple[str, ...], float] = {}
+        self.stack: list[str] = []
+
+    def wrap(self, fn, label: str):
+        def timed(*args, **kwargs):
+            self.stack.append(label)
+            key = tuple(self.stack)
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.seconds[key] = self.seconds.get(key, 0.0) + time.perf_counter() - t0
+                self.stack.pop()
+        return timed
+
+
+@contextlib.contextmanager
+def _timed_package(timers: _Timers):
+    """Wrap the functions a plan calls with ``timers`` (restored on exit)."""
+    import torch
+
+    import inference.map as map_mod
+    from inference.posterior import GraspPosterior
+    from inference.vectorised import VectorisedModel
+    from models.priors import OccupancyPrior
+    from sbi_grasp.nets.ratio import BoundRatios
+
+    patches = [
+        (GraspPosterior, "__init__", "encode + bind ratios"),
+        (GraspPosterior, "sample_proposal", "candidates (grid proposal)"),
+        (GraspPosterior, "sample_prior", "candidates (exact p_0)"),
+        (GraspPosterior, "grid_proposal", "grid proposal"),
+        (VectorisedModel, "log_joint", "log joint, Pyro trace"),
+        (GraspPosterior, "log_density", "log joint, trace-free"),
+        (BoundRatios, "__call__", "ratio forward"),
+        (OccupancyPrior, "log_prob", "occupancy prior forward"),
+        (torch.autograd, "grad", "backward"),
+        (map_mod._SiteAdam, "step", "Adam"),
+        (map_mod, "_refine", "steps"),
+    ]
+    saved = [(obj, attr, getattr(obj, attr)) for obj, attr, _ in patches]
+    try:
+        for obj, attr, label in patches:
+            setattr(obj, attr, timers.wrap(getattr(obj, attr), label))
+        yield
+    finally:
+        for obj, attr, fn in saved:
+            setattr(obj, attr, fn)
+
+
+def _tree(keys: list[tuple[str, ...]]) -> list[tuple[str, ...]]:
+    """``keys`` depth first (children after their parent, in order of appearance), with a
+    ``(*parent, "rest")`` row after the children of every parent."""
+    out = []
+
+    def visit(prefix: tuple[str, ...]) -> None:
+        children = [k for k in keys if len(k) == len(prefix) + 1 and k[:-1] == prefix]
+        for c in children:
+            out.append(c)
+            visit(c)
+        if children:
+            out.append(prefix + ("rest",))
+
+    visit(())
+    return out
+
+
+def _part(sec: dict[tuple[str, ...], float], key: tuple[str, ...]) -> float:
+    """Seconds of ``key``; a ``rest`` row is its parent less the parent's other children."""
+    if key[-1] != "rest":
+        return sec.get(key, 0.0)
+    parent = key[:-1]
+    total = sec[("whole plan",)] if not parent else sec.get(parent, 0.0)
+    return total - sum(v for k, v in sec.items()
+                       if len(k) == len(key) and k[:-1] == parent and k != ("whole plan",))
+
+
+#: Names of the plan's top-level parts in the ``--profile`` table.
+_TOP_NAMES = {("log joint, Pyro trace",): "ranking (log joint, Pyro trace)",
+              ("log joint, trace-free",): "trace-free density checked at the kept candidates",
+              ("rest",): "rest of the plan"}
+
+
+def _median_time(fn, repeats: int = 50) -> float:
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def profile(pcs: list[np.ndarray], models: list[str], compile_ratio: bool,
+            paper: bool = False) -> None:
+    """Where the time of a plan goes (``--profile``), one thread; the default MAP settings or
+    (``paper``) the paper's."""
+    import torch
+
+    from inference.models_store import load_trained
+
+    torch.set_num_threads(1)
+    for model in models:
+        trained = load_trained(None, model=model)
+        settings = LEVERS[0][1] if paper else {}
+        trained.posterior(pcs[0]).map(seed=0, **settings)  # untimed: a process's first plan
+        per_cloud, steps, keys = [], [], []
+        for i, P in enumerate(pcs):
+            timers = _Timers()
+            with _timed_package(timers):
+                t0 = time.perf_counter()
+                post = trained.posterior(P)
+                res = post.map(seed=i, **settings)
+                total = time.perf_counter() - t0
+            keys += [k for k in timers.seconds if k not in keys]
+            per_cloud.append({**timers.seconds, ("whole plan",): total})
+            steps.append(res["steps"])
+        n_steps = np.array(steps, float)
+        kind = "paper-setting" if paper else "default"
+        print(f"\n{model}: where a {kind} plan's time goes, {len(pcs)} clouds, one thread "
+              f"(median over clouds; steps taken: median {np.median(n_steps):.0f}, "
+              f"range {n_steps.min():.0f}–{n_steps.max():.0f})")
+        print("| part | median ms | range ms | ms per step (median) |")
+        print("| --- | --- | --- | --- |")
+        for key in [*_tree(keys), ("whole plan",)]:
+            v = np.array([1e3 * _part(c, key) for c in per_cloud])
+            per = (f"{np.median(v / np.maximum(n_steps, 1)):.2f}" if key[0] == "steps"
+                   else "")
+            name = "· " * (len(key) - 1) + _TOP_NAMES.get(key, key[-1])
+            print(f"| {name} | {np.median(v):.1f} | {v.min():.1f}–{v.max():.1f} | {per} |")
+        _profile_parts(post, compile_ratio)
+
+
+def _profile_parts(post, compile_ratio: bool) -> None:
+    """The ratio's and the prior's forward and forward + backward alone, on 20 candidates."""
+    import torch
+
+    cands = post.sample_proposal(20, seed=0)
+    x0, q0 = cands["x"], cands["q"]
+    dx, dq = post._site_dists()
+    ratio_fns = post._ratio_fns()
+
+    def ratio(x, q):
+        h = post.module.to_grasp(x, q)
+        return sum(fn(h, post.S) for fn in ratio_fns)
+
+    def prior(x, q):
+        return dx.log_prob(x) + dq.log_prob(q)
+
+    def fwd(f):
+        def run():
+            x, q = x0.clone().requires_grad_(), q0.clone().requires_grad_()
+            return f(x, q)
+        return run
+
+    def fwd_bwd(f):
+        def run():
+            x, q = x0.clone().requires_grad_(), q0.clone().requires_grad_()
+            return torch.autograd.grad(f(x, q).sum(), [x, q], allow_unused=True)
+        return run
+
+    print("\nalone, 20 candidates, median of 50 (ms):")
+    print("| part | forward | forward + backward | backward |\n| --- | --- | --- | --- |")
+    for name, f in (("ratio (all rounds)", ratio), ("prior (occupancy + orientation)", prior)):
+        a, b = _median_time(fwd(f)), _median_time(fwd_bwd(f))
+        print(f"| {name} | {1e3 * a:.2f} | {1e3 * b:.2f} | {1e3 * (b - a):.2f} |")
+    if compile_ratio:
+        compiled = torch.compile(ratio)
+        t0 = time.perf_counter()
+        fwd_bwd(compiled)()
+        t_compile = time.perf_counter() - t0
+        eager, comp = _median_time(fwd_bwd(ratio)), _median_time(fwd_bwd(compiled))
+        print(f"ratio forward + backward, torch.compile: {1e3 * comp:.2f} ms against "
+              f"{1e3 * eager:.2f} ms eager (first call, compiling: {t_compile:.1f} s)")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--scenes", type=int, default=5)
@@ -245,15 +438,26 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=None, choices=SHIPPED)
     parser.add_argument("--levers", action="store_true")
     parser.add_argument("--first-plan", type=int, default=0, metavar="N")
+    parser.add_argument("--profile", action="store_true",
+                        help="where a plan's time goes (one thread)")
+    parser.add_argument("--compile", action="store_true",
+                        help="with --profile: also the ratio's step through torch.compile")
+    parser.add_argument("--paper", action="store_true",
+                        help="with --profile: the paper's MAP settings instead of the default")
     parser.add_argument("--json", default=None, help="write the compare times here")
     parser.add_argument("--worker", metavar="CLOUDS", default=None, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker is not None:
         worker(args.worker, args.models[0], args.compare)
         return
+    if (args.compile or args.paper) and not args.profile:
+        parser.error("--compile and --paper go with --profile")
     models = args.models or (["packed_6dof"] if args.compare and not _is_checkout(
         Path(args.compare)) else list(SHIPPED))
     pcs = clouds(args.scenes)
+    if args.profile:
+        profile(pcs, models, args.compile, args.paper)
+        return
     if args.levers:
         levers(pcs, models)
     if args.first_plan:

@@ -22,7 +22,7 @@ Encoder. The occupancy network's planes are shared and frozen (``encoder="frozen
 default): they are computed once per scene, before training, and every member of an ensemble
 reads the same planes, so at inference one encoding serves all members. ``encoder="finetune"``
 trains the encoder jointly with the classifier (each member then needs its own encoder); it
-exists to measure that choice (``benchmarks/bench_nets.py``).
+exists to measure that choice (``benchmarks/bench_frozen_encoder.py``, paired over seeds).
 """
 
 from __future__ import annotations
