@@ -1,11 +1,14 @@
 """The p_t sampler against a near-exact reference, per held-out scene (issue: Table II's sampler).
 
 For each held-out scene (VGN packed/test by default) and each proposal p_t, t ≥ 1, of a trained
-model (the shipped 6-DoF model by default), ``--grasps`` grasps are drawn four ways:
+model (the shipped 6-DoF model by default), ``--grasps`` grasps are drawn by ``--methods``:
 
-* ``short``: the ``default`` preset's sampler as SNRE runs it for every round's data and
-  Table II (``hmc_chains``, ``hmc_warmup``, ``hmc_steps``, and an i-SIR global move among
-  ``hmc_candidates`` points after every transition, :mod:`inference.isir`);
+* ``short``: the ``default`` preset's chains (``hmc_chains``, ``hmc_warmup``, ``hmc_steps``)
+  with an i-SIR global move among ``hmc_candidates`` points after every transition whose
+  candidates are exact p_0 draws (:mod:`inference.isir`, ``proposal="prior"``);
+* ``mix``: the same chains with i-SIR moves whose candidates come from a kernel-mixture
+  proposal fitted before the chains run (:func:`inference.isir.fit_mixture`) instead of p_0,
+  as SNRE samples every round's data and Table II; ``mix-<K>``: with K candidates per move;
 * ``hmc``: the same chains without the global moves (GeodesicHMC alone);
 * ``long``: GeodesicHMC alone with ``--long-warmup`` warm-up steps of ``--long-steps`` leapfrog
   steps;
@@ -19,7 +22,9 @@ Every set is executed in the same scene. Printed per scene: the success rate, th
 spread (mean of the three coordinates' standard deviations, mm) and the orientation spread
 (1 − the largest eigenvalue of the mean of q qᵀ: 0 for one orientation, 0.75 for uniform on S³);
 then pooled GSR with a Wilson 95 % interval and the HMC health records
-(:func:`inference.health.sampler_health`). ``--out FILE`` writes everything as JSON.
+(:func:`inference.health.sampler_health`; ``r_hat_iid``, ``r_hat_iid_q95`` and
+``r_hat_iid_median`` are R-hat's noise floor for exact draws of the same shape).
+``--out FILE`` writes everything as JSON.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_sampler.py --scenes 10 [--pool 200000]
         [--objects /work/shared/assets/vgn/packed] [--model-dir DIR] [--out FILE]
@@ -75,7 +80,7 @@ def reference(post, n: int, pool: int, seed: int) -> tuple[dict, float]:
 
 
 def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start: bool,
-        candidates: int = 1):
+        candidates: int = 1, proposal: str = "prior", mixture: dict | None = None):
     from inference.health import sampler_health
     from inference.isir import sample_with_global_moves
 
@@ -84,9 +89,12 @@ def hmc(post, n: int, chains: int, warmup: int, steps: int, seed: int, old_start
     if candidates > 1:
         grouped, info = sample_with_global_moves(post, draws, num_chains=chains,
                                                  warmup_steps=warmup, num_steps=steps,
-                                                 candidates=candidates, seed=seed)
+                                                 candidates=candidates, seed=seed,
+                                                 proposal=proposal, mixture=mixture)
         health = sampler_health((info["kernel"], grouped, warmup), info["init"])
         health["global_moves_accepted"] = info["moved"]
+        if "stage_ess" in info["proposal"]:
+            health["mixture_relative_ess"] = info["proposal"]["stage_ess"]
         sites = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
         keep = torch.as_tensor(np.random.default_rng(seed).permutation(draws * chains)[:n])
         return {k: sites[k][keep] for k in ("x", "q")}, health
@@ -140,7 +148,10 @@ def main() -> None:
     parser.add_argument("--long-steps", type=int, default=10)
     parser.add_argument("--candidates", type=int, default=default["hmc_candidates"])
     parser.add_argument("--methods", default="short,hmc,old,long,reference",
-                        help="comma-separated; also hmc-<chains>-<warmup>-<leapfrog steps>")
+                        help="comma-separated; also hmc-<chains>-<warmup>-<leapfrog steps>, "
+                             "mix, mix-<candidates>")
+    parser.add_argument("--mix-stages", type=int, default=3, help="fit_mixture's stages")
+    parser.add_argument("--mix-pool", type=int, default=8192, help="fit_mixture's pool")
     parser.add_argument("--rounds", default=None, help="proposals p_t to test, e.g. 2 (all)")
     parser.add_argument("--seed", type=int, default=1234)
     parser.add_argument("--out", type=Path, default=None)
@@ -172,8 +183,13 @@ def main() -> None:
                         c, w, s = 50, 20, 4
                     if m.startswith("hmc-"):  # hmc-<chains>-<warmup>-<leapfrog steps>
                         c, w, s = (int(v) for v in m.split("-")[1:])
-                    k = args.candidates if m == "short" else 1
-                    sites, health = hmc(post, args.grasps, c, w, s, seed, m == "old", k)
+                    k = args.candidates if m in ("short", "mix") else 1
+                    if m.startswith("mix-"):
+                        k = int(m.split("-")[1])
+                    proposal = "mixture" if m.startswith("mix") else "prior"
+                    sites, health = hmc(post, args.grasps, c, w, s, seed, m == "old", k,
+                                        proposal, {"stages": args.mix_stages,
+                                                   "pool": args.mix_pool})
                 seconds = time.perf_counter() - t0
                 g = sites_to_grasps(sites["x"], sites["q"]).double().numpy()
                 ok = np.asarray(hand.execute(g, scene.object_ids,
@@ -186,7 +202,8 @@ def main() -> None:
                 print(f"scene {i:2d} p{t} {m:<9} GSR {ok.mean():6.1%}  pos {pos:5.1f} mm  "
                       f"ori {ori:.3f}  {seconds:6.1f} s  "
                       + " ".join(f"{k}={v:.3g}" for k, v in health.items()
-                                 if k in ("r_hat_max", "distinct_starts", "sir_ess")),
+                                 if k in ("r_hat_max", "r_hat_iid", "global_moves_accepted",
+                                          "mixture_relative_ess", "sir_ess")),
                       flush=True)
     sim.close()
     print(f"\n{args.scenes} scenes, {time.perf_counter() - t_start:.0f} s")
@@ -214,8 +231,9 @@ def main() -> None:
                      "health": health}
             summary[f"p{t}/{m}"] = entry
             hs = " ".join(f"{key}={val:.3g}" for key, val in health.items()
-                          if key in ("r_hat_max", "ess_bulk_min", "distinct_starts",
-                                     "sir_ess", "accept_mean"))
+                          if key in ("r_hat_max", "r_hat_median", "r_hat_iid",
+                                     "r_hat_iid_q95", "r_hat_iid_median", "ess_bulk_min",
+                                     "sir_ess", "accept_mean", "global_moves_accepted"))
             print(f"p{t:<7} {m:<10} {k / n:6.1%} [{lo:5.1%}, {hi:5.1%}] "
                   f"{entry['position_spread_mm']:7.1f} {entry['orientation_spread']:6.3f} "
                   f"{entry['abs_gsr_deviation_from_reference'] or 0:27.3f}  {hs}")

@@ -243,7 +243,8 @@ def _sampler_table(metrics: dict) -> str:
                 for name, h in metrics.get("heldout", {}).items() if "sampler" in h]
     if not entries:
         return ""
-    keys = [k for k in HEALTH_KEYS] + ["global_moves_accepted"]
+    keys = [k for k in HEALTH_KEYS if k != "r_hat_components"]
+    keys += ["r_hat_median", "r_hat_iid_median", "global_moves_accepted"]
     keys = [k for k in keys if any(k in rec for _, rec in entries)]
 
     def fmt(v):
@@ -257,8 +258,11 @@ def _sampler_table(metrics: dict) -> str:
             + "<p>Per proposal, over its scenes: the largest R-hat and smallest bulk ESS (of the "
               "position and the rotation matrix's entries), the mean acceptance, the "
               "divergences, the smallest effective sample size of the starting points' "
-              "importance weights and of distinct starting points. R-hat above 1.05 means the "
-              "chains disagree: the proposal's draws are not those of p_t.</p>")
+              "importance weights and of distinct starting points. R-hat has its own noise: "
+              "r_hat_iid (r_hat_iid_q95) is the median (95 % quantile) that exact independent "
+              "draws of the same shape reach for the same statistic, r_hat_iid_median that of "
+              "the median over scenes. An R-hat well above its floor means the chains "
+              "disagree: the proposal's draws are not those of p_t.</p>")
 
 
 def _coverage_section(calib: dict) -> str:

@@ -77,6 +77,7 @@ class SNREConfig:
     hmc_warmup: int = 30
     hmc_steps: int = 6
     hmc_candidates: int = 1
+    hmc_proposal: str = "mixture"
     scenes_per_shard: int = 4
     workers: int = 1
     ray_address: str | None = None
@@ -90,6 +91,11 @@ class SNREConfig:
                      "occupancy_epochs", "scenes_per_shard", "workers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be ≥ 1, got {getattr(self, name)}")
+        from inference.isir import PROPOSALS
+
+        if self.hmc_proposal not in PROPOSALS:
+            raise ValueError(f"hmc_proposal must be one of {', '.join(PROPOSALS)}, "
+                             f"got {self.hmc_proposal!r}")
         if self.loss not in ("nre", "bnre"):
             raise ValueError(f"loss must be 'nre' or 'bnre', got {self.loss!r}")
         from sbi_grasp.sim.scene import check_data_scenario, check_friction_prior
@@ -125,7 +131,9 @@ class RunProposal:
     """The proposal p_t of a run: p_0 with no ratios, else p_0 Π_{k<t} r̂_k by GeodesicHMC.
 
     With ``config.hmc_candidates`` K > 1 every HMC transition is followed by a global i-SIR
-    move among K points (:mod:`inference.isir`), so the chains cross between modes. With
+    move among K points (:mod:`inference.isir`), so the chains cross between modes; the
+    candidates come from ``config.hmc_proposal``: ``mixture`` (a kernel mixture fitted to the
+    target before the chains run, the default) or ``prior`` (exact p_0 draws). With
     ``health_log`` set, the health of every scene's chains
     (:func:`~inference.health.sampler_health`) is appended to that file as one JSON line.
     Picklable (it holds paths; networks are loaded lazily in each worker).
@@ -181,7 +189,8 @@ class RunProposal:
         if cfg.hmc_candidates > 1:
             grouped, info = sample_with_global_moves(
                 post, draws, num_chains=chains, warmup_steps=cfg.hmc_warmup,
-                num_steps=cfg.hmc_steps, candidates=cfg.hmc_candidates, seed=seed)
+                num_steps=cfg.hmc_steps, candidates=cfg.hmc_candidates, seed=seed,
+                proposal=cfg.hmc_proposal)
             health = sampler_health((info["kernel"], grouped, cfg.hmc_warmup), info["init"])
             health["global_moves_accepted"] = info["moved"]
             sites = {k: v.reshape(-1, *v.shape[2:]) for k, v in grouped.items()}
@@ -315,6 +324,7 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
         stored.setdefault("scenario", "packed")  # a run recorded without it is packed
         stored.setdefault("friction_prior", "paper")  # ... and drew μ from the paper's U(1, 2)
         stored.setdefault("hmc_candidates", 1)  # a run recorded without it had no global moves
+        stored.setdefault("hmc_proposal", "prior")  # ... or drew their candidates from p_0
         if stored != json.loads(json.dumps(config.to_dict())):
             diffs = sorted(k for k in stored if stored[k] != config.to_dict().get(k))
             raise ValueError(f"{root} holds a run with another configuration (differs in "

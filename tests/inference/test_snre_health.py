@@ -2,7 +2,9 @@
 
 Statistical tolerance of the mixing test: the fraction of draws in one of two equal modes is
 checked to 5 standard errors estimated from the spread between chains (chains are
-independent), so a correct sampler fails with probability below 1e-5.
+independent), so a correct sampler fails with probability below 1e-5. The R-hat noise floor's
+95 % quantile is checked against 300 fresh runs of exact draws scored by ArviZ: the fraction
+below it is binomial, sd 0.013, checked to 4 sd (false alarm below 1e-4).
 """
 
 import json
@@ -15,7 +17,7 @@ import pyro.distributions as dist
 import pytest
 import torch
 
-from inference.health import HEALTH_KEYS, importance_ess, merge_health
+from inference.health import HEALTH_KEYS, iid_r_hat, importance_ess, merge_health, split_r_hat
 from inference.isir import sample_with_global_moves
 from inference.snre import run_snre
 from models.sphere import UniformSphere
@@ -93,7 +95,8 @@ class _TwoModes:
 
 def _fraction_in_minus_mode(candidates):
     g, info = sample_with_global_moves(_TwoModes(), 40, num_chains=16, warmup_steps=10,
-                                       num_steps=4, candidates=candidates, seed=3)
+                                       num_steps=4, candidates=candidates, seed=3,
+                                       proposal="prior")
     per_chain = (g["x"][..., 0] < 0).double().mean(1).numpy()
     return per_chain, info
 
@@ -144,3 +147,43 @@ def test_export_records_the_networks_and_no_machine_paths(smoke_run, tmp_path):
     assert [e.config.n_members for e in trained.ratios] == [
         r["n_members"] for r in info["networks"]["ratios"]]
     assert np.isfinite(info["table_ii"]["p1"])
+
+
+def test_split_r_hat_is_arviz_rhat():
+    from arviz_stats.base import array_stats
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((20, 10, 15))
+    a[:4, :2] += 1.0  # chains that disagree
+    a[5] = np.round(a[5])  # ties
+    ref = np.asarray(array_stats.rhat(a, chain_axis=1, draw_axis=2))
+    np.testing.assert_allclose(split_r_hat(a), ref, rtol=1e-12)
+
+
+def test_iid_floor_matches_exact_draws_scored_by_arviz():
+    from arviz_stats.base import array_stats
+
+    q95 = iid_r_hat(10, 15, 12, q=0.95)
+    assert 1.0 < iid_r_hat(10, 15, 12) < q95 < 1.2
+    rng = np.random.default_rng(7)  # not the floor's own seed
+    runs = 300
+    draws = rng.standard_normal((runs, 12, 10, 15))
+    stat = np.asarray(array_stats.rhat(draws, chain_axis=2, draw_axis=3)).max(-1)
+    below = float((stat <= q95).mean())
+    assert abs(below - 0.95) < 4 * math.sqrt(0.95 * 0.05 / runs), below
+    # the largest over many scenes grows: the floor of a max over 240 runs of 10 x 20 draws
+    assert iid_r_hat(10, 20, 12, runs=240) > iid_r_hat(10, 20, 12, q=0.95)
+    assert math.isnan(iid_r_hat(1, 15)) and math.isnan(iid_r_hat(10, 3))
+
+
+def test_merge_health_reports_median_and_noise_floors():
+    recs = [{"chains": 10, "draws_per_chain": 15, "r_hat_max": r, "r_hat_components": 12}
+            for r in (1.02, 1.05, 1.30, 1.04)]
+    m = merge_health(recs)
+    assert m["r_hat_max"] == 1.30 and m["r_hat_median"] == pytest.approx(1.045)
+    assert m["r_hat_iid"] == pytest.approx(iid_r_hat(10, 15, 12, runs=4))
+    assert m["r_hat_iid_median"] < m["r_hat_iid"] < m["r_hat_iid_q95"]
+    assert m["r_hat_iid"] > iid_r_hat(10, 15, 12)  # the max over 4 runs exceeds one run's
+    # a record without R-hat (too few draws) does not count towards the floor
+    m2 = merge_health(recs + [{"chains": 10, "draws_per_chain": 3, "r_hat_max": math.nan}])
+    assert m2["r_hat_iid"] == m["r_hat_iid"] and m2["runs"] == 5
