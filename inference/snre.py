@@ -248,6 +248,24 @@ def _simulate(config: SNREConfig, out: Path, *, scenes: int, grasps: int, propos
                     executor=executor_from_options(config.workers, config.ray_address))
 
 
+def _heldout_split(objects: str | None) -> str:
+    """The split of Table II's held-out scenes: a folder's ``test/`` objects (VGN's packed),
+    else the committed held-out objects it holds (VGN's pile, whose only subfolder is
+    ``train/``), else the folder itself (the ``test`` split of a plain folder)."""
+    import os
+
+    from sbi_grasp.sim.assets import object_set
+
+    objects = objects or os.environ.get("SBI_GRASP_OBJECTS")
+    if not objects or (Path(objects).expanduser() / "test").is_dir():
+        return "test"
+    try:
+        object_set(objects, split="heldout")
+    except ValueError:  # no held-out object in it
+        return "test"
+    return "heldout"
+
+
 def _record_health(table: dict, key: str, log: Path, metrics_path: Path,
                    metrics: dict | None = None) -> None:
     """``table[key]["sampler"]``: the merged health of the scenes logged in ``log``."""
@@ -412,7 +430,8 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
         hdir = root / "heldout" / name
         datasets[f"heldout/{name}"] = _simulate(
             config, hdir, scenes=config.heldout_scenes, grasps=config.heldout_grasps,
-            proposal=proposal, seed=int(seeds[4]), split="test", progress=progress)
+            proposal=proposal, seed=int(seeds[4]), split=_heldout_split(config.objects),
+            progress=progress)
         if name not in heldout:
             data = load_dataset(hdir)
             per_scene = data["success"].mean(1)
