@@ -137,3 +137,17 @@ def test_4dof_run_trains_a_top_down_model_that_plans(tmp_path):
     R = quat_to_matrix(best["grasp"][3:].double())
     torch.testing.assert_close(R[:, 2], torch.tensor([0.0, 0.0, -1.0], dtype=R.dtype),
                                atol=1e-5, rtol=0)
+
+
+def test_table_ii_scenes_use_a_folders_unseen_objects(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from inference.snre import _heldout_split
+
+    monkeypatch.delenv("SBI_GRASP_OBJECTS", raising=False)
+    (tmp_path / "test").mkdir()
+    assert _heldout_split(str(tmp_path)) == "test"  # VGN packed's layout: its test/ split
+    assert _heldout_split(None) == "test"  # the embedded set's test split
+    pile = Path("/work/shared/assets/vgn/pile")
+    if pile.is_dir():  # VGN pile has only train/: its committed held-out objects
+        assert _heldout_split(str(pile)) == "heldout"
