@@ -32,8 +32,19 @@ intended for planning and is *not* what coverage tests.) Successful grasps drawn
    the expectation over successful grasps, in which a scene weighs by its success rate); the
    equal-weight-per-scene curve is stored beside it (``scene_weighted``). Beside the pointwise
    band (each level alone at 95 %) a simultaneous band holds the whole curve at 95 %
-   (:func:`simultaneous_band`): "the diagonal lies within the band at every level" is a test
-   of the simultaneous band; an exact sampler leaves the pointwise band at some level often.
+   (:func:`simultaneous_band`), and the same replicates give a 95 % interval of the signed
+   area (``signed_area_interval``);
+5. pass/fail (``verdict``, :func:`verdict`) is read off the simultaneous by-scene bootstrap
+   band: ``calibrated`` when the diagonal lies within it at every level, ``not_overconfident``
+   when the diagonal is nowhere above it. Neither pointwise ruler is a test of "on the
+   diagonal at every level": over ~50 correlated levels an exact sampler's curve (200 scenes,
+   16 truths each) leaves the pointwise bootstrap band at some level in 43 % of repeats, and
+   a per-level Clopper–Pearson band of as many independent truths
+   (``diagnostics.coverage.coverage_band``) in 58 %, being narrower (it ignores that the
+   truths of a scene share its samples; the bootstrap band is 1.0–1.3× its width). The
+   simultaneous band was left in 8 % of those repeats (nominal 5 %); with ~20 scenes the
+   bootstrap over so few scenes makes it too narrow (20 %). BENCHMARKS.md, "sbi-grasp
+   calibrate", has the figures.
 
 Everything is written under ``out``: the datasets (``data/p<t>/``, resumable shard by shard),
 one record per finished scene (``scenes/round-<t>.jsonl``, so a killed run resumes), then
@@ -43,8 +54,11 @@ one record per finished scene (``scenes/round-<t>.jsonl``, so a killed run resum
 
     {"rounds": [{"round": t, "truths": n, "scenes": s,
                  "ensemble": {"levels", "coverage", "signed_area", "band_low", "band_high",
-                              "max_below", "scene_weighted": {...}},
+                              "diagonal_outside_band", "scene_weighted": {...},
                               "simultaneous_band": {"low", "high", "q", "diagonal_outside"},
+                              "signed_area_interval": [low, high],
+                              "verdict": {"calibrated", "not_overconfident", "below",
+                                          "above", "band"}},
                  "members": [{"signed_area", ...}, ...],
                  "control": {...}}],
      "settings": {...}, "weighting": "..."}
@@ -65,7 +79,7 @@ import torch
 
 from diagnostics.coverage import bootstrap_coverage, coverage_contributions, coverage_summary
 
-__all__ = ["ModelProposal", "calibrate", "summarise_round", "simultaneous_band",
+__all__ = ["ModelProposal", "calibrate", "summarise_round", "simultaneous_band", "verdict",
            "plot_coverage_rounds", "COVERAGE_FILE", "WEIGHTING"]
 
 COVERAGE_FILE = "coverage.json"
@@ -182,8 +196,11 @@ def simultaneous_band(terms: np.ndarray, groups: np.ndarray, levels: np.ndarray,
     a bootstrap over scenes: ``coverage ± q·sd``, with ``q`` the ``confidence`` quantile of
     ``max_level |replicate − coverage| / sd``.
 
+    The same replicates give the percentile interval of the signed area (trapezoidal rule
+    over ``levels``, as :func:`~diagnostics.coverage.coverage_summary`).
+
     Returns:
-        ``{"low", "high", "q"}`` (``low``/``high`` of shape ``(L,)``).
+        ``{"low", "high", "q", "area_low", "area_high"}`` (``low``/``high`` of shape ``(L,)``).
     """
     rng = rng or np.random.default_rng(0)
     labels, inverse = np.unique(groups, return_inverse=True)
@@ -196,13 +213,33 @@ def simultaneous_band(terms: np.ndarray, groups: np.ndarray, levels: np.ndarray,
         idx = rng.integers(0, len(labels), len(labels))
         reps[b] = sums[idx].sum(0) / counts[idx].sum()
     sd = reps.std(0)
+    a = (1 - confidence) / 2
+    areas = np.trapezoid(reps - levels, levels, axis=1)
+    area = {"area_low": float(np.quantile(areas, a)), "area_high": float(np.quantile(areas, 1 - a))}
     inner = (levels > 0) & (levels < 1) & (sd > 0)
     if not inner.any():
-        return {"low": full.tolist(), "high": full.tolist(), "q": 0.0}
+        return {"low": full.tolist(), "high": full.tolist(), "q": 0.0, **area}
     stat = (np.abs(reps[:, inner] - full[inner]) / sd[inner]).max(1)
     q = float(np.quantile(stat, confidence))
     return {"low": np.clip(full - q * sd, 0, 1).tolist(),
-            "high": np.clip(full + q * sd, 0, 1).tolist(), "q": q}
+            "high": np.clip(full + q * sd, 0, 1).tolist(), "q": q, **area}
+
+
+def verdict(levels: np.ndarray, low: np.ndarray, high: np.ndarray) -> dict[str, Any]:
+    """Pass/fail of a coverage curve against its simultaneous by-scene bootstrap band.
+
+    ``calibrated``: the diagonal lies within the band at every inner level (the curve is not
+    shown to differ from the diagonal anywhere); ``not_overconfident``: the diagonal is nowhere
+    above the band (the curve is on or above the diagonal within its band at every level);
+    ``below`` / ``above``: the levels where the whole band lies below / above the diagonal.
+    """
+    levels, low, high = (np.asarray(v, np.float64) for v in (levels, low, high))
+    inner = (levels > 0) & (levels < 1)
+    below = levels[inner & (high < levels)].tolist()
+    above = levels[inner & (low > levels)].tolist()
+    return {"calibrated": not below and not above, "not_overconfident": not below,
+            "below": below, "above": above,
+            "band": "simultaneous 95 % band of a bootstrap over scenes"}
 
 
 def _curve(records: Sequence[Mapping], key: str, variant: str | None, levels: np.ndarray,
@@ -237,9 +274,12 @@ def _curve(records: Sequence[Mapping], key: str, variant: str | None, levels: np
             sim = simultaneous_band(terms, np.asarray(groups), levels, n_boot=n_boot,
                                     rng=np.random.default_rng(seed + 1))
             lo, hi = np.asarray(sim["low"]), np.asarray(sim["high"])
+            outside_sim = levels[inner & ((levels < lo) | (levels > hi))].tolist()
             entry["simultaneous_band"] = {
                 "low": sim["low"], "high": sim["high"], "q": sim["q"],
-                "diagonal_outside": levels[inner & ((levels < lo) | (levels > hi))].tolist()}
+                "diagonal_outside": outside_sim}
+            entry["signed_area_interval"] = [sim["area_low"], sim["area_high"]]
+            entry["verdict"] = verdict(levels, lo, hi)
             out.update(entry)
         else:
             out["scene_weighted"] = entry

@@ -674,8 +674,10 @@ def report(run_dir, out, scene_index, seed) -> None:
               help="also score every ensemble member alone")
 @click.option("--control-truths", type=click.IntRange(min=0), default=16, show_default=True,
               help="exact p0 truths per scene for the sampler control (0: none)")
+@click.option("--rounds", "round_list", default=None,
+              help="rounds to check, comma-separated (default: all of the model's)")
 def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, num_chains,
-              warmup_steps, num_steps, members, control_truths) -> None:
+              warmup_steps, num_steps, members, control_truths, round_list) -> None:
     """Expected coverage of a trained model on fresh held-out scenes (coverage.json/.png)."""
     import numpy as np
 
@@ -690,17 +692,29 @@ def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, n
         except ValueError as err:
             raise click.BadParameter(f"expected comma-separated integers, got {grasps!r}",
                                      param_hint="--grasps") from err
+    rounds = None
+    if round_list is not None:
+        try:
+            rounds = [int(t) for t in round_list.split(",")]
+        except ValueError as err:
+            raise click.BadParameter(f"expected comma-separated integers, got {round_list!r}",
+                                     param_hint="--rounds") from err
     result = run_calibration(model_dir, model or "packed_6dof", objects=objects, scenes=scenes,
                              seed=seed, out=out, grasps=counts, m_samples=m_samples,
                              num_chains=num_chains, warmup_steps=warmup_steps,
                              num_steps=num_steps, members=members,
-                             control_truths=control_truths)
+                             control_truths=control_truths, rounds=rounds)
     for r in result["rounds"]:
         e, c = r["ensemble"], r["control"]
         line = f"round {r['round']}: {r['truths']} truths in {r['scenes_with_truths']} scenes"
         if e:
             members_area = [m["signed_area"] for m in r["members"] if m]
-            line += (f"; ensemble signed area {e['signed_area']:+.3f} (diagonal outside the "
+            lo, hi = e.get("signed_area_interval", (float("nan"),) * 2)
+            v = e.get("verdict", {})
+            state = ("calibrated" if v.get("calibrated") else
+                     "not overconfident" if v.get("not_overconfident") else "overconfident")
+            line += (f"; ensemble signed area {e['signed_area']:+.3f} [{lo:+.3f}, {hi:+.3f}], "
+                     f"{state} (diagonal outside the "
                      f"pointwise band at {len(e['diagonal_outside_band'])} levels, the "
                      f"simultaneous band at "
                      f"{len(e['simultaneous_band']['diagonal_outside'])})")

@@ -80,6 +80,10 @@ def test_calibrate_command_writes_coverage_and_resumes(smoke_run, tmp_path):
         assert all(lo <= v + 1e-12 and v <= hi + 1e-12 for lo, v, hi in
                    zip(c["band_low"], c["coverage"], c["band_high"], strict=True))
         assert "scene_weighted" in c
+        lo, hi = c["signed_area_interval"]
+        assert lo <= c["signed_area"] + 1e-12 and c["signed_area"] <= hi + 1e-12
+        assert c["verdict"]["calibrated"] == (not c["verdict"]["below"]
+                                              and not c["verdict"]["above"])
         if r["truths"]:
             assert r["ensemble"]["truths"] == r["truths"]
             assert len(r["members"]) == 2
@@ -90,6 +94,12 @@ def test_calibrate_command_writes_coverage_and_resumes(smoke_run, tmp_path):
     assert json.loads((out / "coverage.json").read_text())["rounds"] == result["rounds"]
     changed = runner.invoke(main, [*args[:-1], "4"])
     assert changed.exit_code != 0 and "other settings" in changed.output
+    one = tmp_path / "cal1"
+    only = runner.invoke(main, [*args[:8], str(one), *args[9:], "--rounds", "1"])
+    assert only.exit_code == 0, only.output
+    assert [r["round"] for r in json.loads((one / "coverage.json").read_text())["rounds"]] == [1]
+    bad = runner.invoke(main, [*args[:8], str(one), *args[9:], "--rounds", "7"])
+    assert bad.exit_code != 0 and "7" in bad.output
 
 
 def test_simultaneous_band_is_wider_than_pointwise_and_holds_exact_curves():
@@ -114,3 +124,39 @@ def test_simultaneous_band_is_wider_than_pointwise_and_holds_exact_curves():
         left_pw += bool(np.any(inner & ((levels < pw["low"]) | (levels > pw["high"]))))
     assert left_sim <= 6
     assert left_pw >= left_sim
+
+
+def test_verdict_reads_the_band_against_the_diagonal():
+    from diagnostics.calibrate import verdict
+
+    levels = np.linspace(0, 1, 5)
+    on = verdict(levels, levels - 0.05, levels + 0.05)
+    assert on["calibrated"] and on["not_overconfident"] and not on["below"] and not on["above"]
+    low = verdict(levels, levels - 0.2, levels - 0.01)  # the whole band under the diagonal
+    assert not low["calibrated"] and not low["not_overconfident"]
+    assert low["below"] == [0.25, 0.5, 0.75]  # levels 0 and 1 are not tested
+    high = verdict(levels, levels + 0.01, levels + 0.2)
+    assert not high["calibrated"] and high["not_overconfident"] and high["above"] == [0.25, 0.5,
+                                                                                        0.75]
+
+
+def test_signed_area_interval_covers_an_exact_curve_and_excludes_a_biased_one():
+    # 30 exact repeats of 100 scenes x 8 truths: the 95 % interval of the signed area holds 0
+    # in about 95 % of them; fewer than 24 of 30 has binomial probability < 0.1 %. Truths whose
+    # levels are U(0, 1)^0.7 (an overconfident estimator: the curve is α^(1/0.7) < α, signed
+    # area 1/(1 + 1/0.7) - 1/2 = -0.088) give an interval below 0 every time (the interval's
+    # half-width here is ~0.02, the bias 4 such half-widths).
+    from diagnostics.calibrate import simultaneous_band
+
+    levels = np.linspace(0, 1, 51)
+    rng = np.random.default_rng(4)
+    groups = np.repeat(np.arange(100), 8)
+    held = 0
+    for _ in range(30):
+        exact = simultaneous_band(_terms_from_levels(rng.uniform(size=800), levels), groups,
+                                  levels, n_boot=300, rng=rng)
+        held += exact["area_low"] < 0 < exact["area_high"]
+        biased = simultaneous_band(_terms_from_levels(rng.uniform(size=800) ** 0.7, levels),
+                                   groups, levels, n_boot=300, rng=rng)
+        assert biased["area_high"] < 0
+    assert held >= 24
