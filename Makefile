@@ -45,7 +45,9 @@ models: $(STAMP)
 	$(EXPORT) $(MODELS_RUNS)/packed_6dof_topdown $(SHIPPED)/packed_6dof_topdown "make models"
 	$(TRAIN) --rounds 1 --model topdown_4dof --run-dir $(MODELS_RUNS)/topdown_4dof \
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
-	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(SHIPPED)/topdown_4dof "make models"
+	# not exported into $(SHIPPED): this 4-DoF model plans worse on packed/test than the shipped
+	# packed/train one (BENCHMARKS.md, "The rebuilt models"); plan with it via --model-dir
+	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(MODELS_RUNS)/export/topdown_4dof "make models"
 
 clean:
 	rm -rf $(VENV) out
