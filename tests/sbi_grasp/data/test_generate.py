@@ -166,18 +166,18 @@ def test_an_empty_view_redraws_the_scene_and_other_errors_propagate(monkeypatch)
     real = SceneSimulator.observe
     calls = []
 
-    def empty_first(self, rng):
+    def empty_first(self, rng, index=0):
         calls.append(rng)
         if len(calls) == 1:
             raise EmptyCloudError("nothing in view")
-        return real(self, rng)
+        return real(self, rng, index)
 
     try:
         monkeypatch.setattr(SceneSimulator, "observe", empty_first)
         record = sim.simulate_scene(0)
         assert len(calls) == 2 and record["points"].shape == (2048, 3)
 
-        def broken(self, rng):
+        def broken(self, rng, index=0):
             raise ValueError("no points: a bug whose message happens to read like an outcome")
 
         monkeypatch.setattr(SceneSimulator, "observe", broken)
