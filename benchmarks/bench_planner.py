@@ -27,8 +27,6 @@ or the embedded set), the same for every mode. Modes:
   the plans use the paper's MAP settings (the first row of ``--levers``) instead of the
   default.
 
-Two checkouts against each other: ``benchmarks/bench_side_by_side.py``.
-
     python benchmarks/bench_planner.py [--scenes 10] [--compare DIR] [--levers]
         [--first-plan 3] [--profile [--compile] [--paper]] [--models packed_6dof ...]
 """
