@@ -41,38 +41,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
 
-from bench_nets import L, box_scenes, occupied, optimal_nre_loss  # noqa: E402
+from bench_nets import OCC_CONFIG, make_problem, optimal_nre_loss  # noqa: E402
 
 from inference.nre import train_ratio  # noqa: E402
 from inference.occupancy import train_occupancy  # noqa: E402
-from sbi_grasp.geometry import quat_to_matrix, random_quat  # noqa: E402
-from sbi_grasp.nets.convonet import ConvOccupancyNet, ConvONetConfig  # noqa: E402
+from sbi_grasp.nets.convonet import ConvOccupancyNet  # noqa: E402
 from sbi_grasp.nets.ratio import RatioConfig, RatioEstimator  # noqa: E402
 
-OCC_CONFIG = ConvONetConfig(c_dim=16, hidden_dim=32, plane_resolution=24, unet_depth=3,
-                            unet_start_filters=16)
 MODES = ("frozen", "finetune")
-
-
-def make_problem(n_scenes: int, n_grasps: int, n_queries: int, seed: int):
-    """Clouds, occupancy queries and labels, grasps, outcomes and the true success logits."""
-    rng = np.random.default_rng(seed)
-    P, boxes = box_scenes(n_scenes, 2048, rng)
-    half = n_queries // 2
-    X = np.concatenate([rng.uniform(0, L, (n_scenes, half, 3)),
-                        P[:, :half].numpy() + rng.normal(0, 0.01, (n_scenes, half, 3))], 1)
-    X = np.clip(X, 0, L)
-    Y = torch.tensor(np.stack([occupied(b, x) for b, x in zip(boxes, X, strict=True)]))
-    M = n_grasps
-    x = np.concatenate([P[:, : M // 2].numpy() + rng.normal(0, 0.01, (n_scenes, M // 2, 3)),
-                        rng.uniform(0.02, 0.28, (n_scenes, M - M // 2, 3))], 1).clip(0, L)
-    q = random_quat(n_scenes * M, rng).reshape(n_scenes, M, 4)
-    h = torch.tensor(np.concatenate([x, q], -1), dtype=torch.float32)
-    inside = np.stack([occupied(b, xi) for b, xi in zip(boxes, x, strict=True)])
-    a = -quat_to_matrix(h[..., 3:])[..., 2, 2].numpy()
-    f = 3 * (2 * inside - 1) + 2 * a - 1
-    S = torch.tensor(rng.random((n_scenes, M)) < 1 / (1 + np.exp(-f)))
-    return P, torch.tensor(X, dtype=torch.float32), Y, h, S, f
 
 
 def main() -> None:

@@ -200,29 +200,21 @@ def section_sizes(rows: list[tuple[str, str]]) -> None:
                          f"{n:,} / {path.stat().st_size / 1024:,.0f} KiB"))
 
 
-def section_compare(args, rows: list[tuple[str, str]]) -> None:
-    """Frozen shared planes versus end-to-end training, on a scene-dependent problem.
+#: The occupancy network of the frozen-versus-finetuned comparison.
+OCC_CONFIG = ConvONetConfig(c_dim=16, hidden_dim=32, plane_resolution=24, unet_depth=3,
+                            unet_start_filters=16)
 
-    S ~ Bernoulli(σ(f)), f = 3 (2 occupied(x) - 1) + 2 a - 1, with a = -R(q)[2, 2]: grasps
-    inside a box and from above succeed more often, so the classifier must read the scene.
-    """
-    rng = np.random.default_rng(2)
-    occ_cfg = ConvONetConfig(c_dim=16, hidden_dim=32, plane_resolution=24, unet_depth=3,
-                             unet_start_filters=16)
-    n_scenes, M, K = args.compare_scenes, 400, 2048
+
+def make_problem(n_scenes: int, n_grasps: int, n_queries: int, seed: int):
+    """Clouds, occupancy queries and labels, grasps, outcomes and the true success logits."""
+    rng = np.random.default_rng(seed)
     P, boxes = box_scenes(n_scenes, 2048, rng)
-    X = np.concatenate([rng.uniform(0, L, (n_scenes, K // 2, 3)),
-                        P[:, : K // 2].numpy() + rng.normal(0, 0.01, (n_scenes, K // 2, 3))], 1)
+    half = n_queries // 2
+    X = np.concatenate([rng.uniform(0, L, (n_scenes, half, 3)),
+                        P[:, :half].numpy() + rng.normal(0, 0.01, (n_scenes, half, 3))], 1)
     X = np.clip(X, 0, L)
     Y = torch.tensor(np.stack([occupied(b, x) for b, x in zip(boxes, X, strict=True)]))
-    X = torch.tensor(X, dtype=torch.float32)
-    occ = ConvOccupancyNet(occ_cfg, seed=0)
-    t = time.perf_counter()
-    occ_hist = train_occupancy(occ, P, X, Y, epochs=args.occ_epochs, batch_size=4, lr=2e-3,
-                               val_fraction=0.2, patience=5, seed=0, progress=args.progress)
-    rows.append(("compare: occupancy pretraining",
-                 f"val IoU {max(occ_hist['val_iou']):.3f} in {time.perf_counter() - t:.0f} s"))
-    # Half the grasps near the surfaces (like the occupancy prior), half uniform.
+    M = n_grasps
     x = np.concatenate([P[:, : M // 2].numpy() + rng.normal(0, 0.01, (n_scenes, M // 2, 3)),
                         rng.uniform(0.02, 0.28, (n_scenes, M - M // 2, 3))], 1).clip(0, L)
     q = random_quat(n_scenes * M, rng).reshape(n_scenes, M, 4)
@@ -231,7 +223,25 @@ def section_compare(args, rows: list[tuple[str, str]]) -> None:
     a = -quat_to_matrix(h[..., 3:])[..., 2, 2].numpy()
     f = 3 * (2 * inside - 1) + 2 * a - 1
     S = torch.tensor(rng.random((n_scenes, M)) < 1 / (1 + np.exp(-f)))
-    cfg = RatioConfig.for_occupancy(occ_cfg)
+    return P, torch.tensor(X, dtype=torch.float32), Y, h, S, f
+
+
+def section_compare(args, rows: list[tuple[str, str]]) -> None:
+    """Frozen shared planes versus end-to-end training, on a scene-dependent problem
+    (:func:`make_problem`; ``benchmarks/bench_frozen_encoder.py`` repeats it over seeds).
+
+    S ~ Bernoulli(σ(f)), f = 3 (2 occupied(x) - 1) + 2 a - 1, with a = -R(q)[2, 2]: grasps
+    inside a box and from above succeed more often, so the classifier must read the scene.
+    """
+    n_scenes, M = args.compare_scenes, 400
+    P, X, Y, h, S, f = make_problem(n_scenes, M, 2048, seed=2)
+    occ = ConvOccupancyNet(OCC_CONFIG, seed=0)
+    t = time.perf_counter()
+    occ_hist = train_occupancy(occ, P, X, Y, epochs=args.occ_epochs, batch_size=4, lr=2e-3,
+                               val_fraction=0.2, patience=5, seed=0, progress=args.progress)
+    rows.append(("compare: occupancy pretraining",
+                 f"val IoU {max(occ_hist['val_iou']):.3f} in {time.perf_counter() - t:.0f} s"))
+    cfg = RatioConfig.for_occupancy(OCC_CONFIG)
     results = {}
     for mode in ("frozen", "finetune"):
         enc = copy.deepcopy(occ)
