@@ -643,6 +643,17 @@ def report(run_dir, out, scene_index, seed) -> None:
     click.echo(f"report written to {path}")
 
 
+def _int_list(value: str | None, hint: str) -> list[int] | None:
+    """``"1,2,3"`` as ``[1, 2, 3]`` (``None`` stays ``None``); else a usage error for ``hint``."""
+    if value is None:
+        return None
+    try:
+        return [int(v) for v in value.split(",")]
+    except ValueError as err:
+        raise click.BadParameter(f"expected comma-separated integers, got {value!r}",
+                                 param_hint=hint) from err
+
+
 @main.command()
 @click.option("--model", default=None,
               help="a shipped model (packed_6dof, packed_6dof_topdown, topdown_4dof); "
@@ -685,20 +696,8 @@ def calibrate(model, model_dir, objects, scenes, seed, out, grasps, m_samples, n
 
     if model is not None and model_dir is not None:
         raise click.UsageError("give --model or --model-dir, not both")
-    counts = None
-    if grasps is not None:
-        try:
-            counts = [int(g) for g in grasps.split(",")]
-        except ValueError as err:
-            raise click.BadParameter(f"expected comma-separated integers, got {grasps!r}",
-                                     param_hint="--grasps") from err
-    rounds = None
-    if round_list is not None:
-        try:
-            rounds = [int(t) for t in round_list.split(",")]
-        except ValueError as err:
-            raise click.BadParameter(f"expected comma-separated integers, got {round_list!r}",
-                                     param_hint="--rounds") from err
+    counts = _int_list(grasps, "--grasps")
+    rounds = _int_list(round_list, "--rounds")
     result = run_calibration(model_dir, model or "packed_6dof", objects=objects, scenes=scenes,
                              seed=seed, out=out, grasps=counts, m_samples=m_samples,
                              num_chains=num_chains, warmup_steps=warmup_steps,
