@@ -426,12 +426,12 @@ def run_snre(rounds: int = 2, *, preset: str = "default", run_dir: str | Path = 
     proposals = [("uniform", UniformProposal())] + [
         (f"p{t}", RunProposal(root, t, config, health_log=root / "heldout" / f"p{t}.sampler.jsonl"))
         for t in range(rounds + 1)]
+    heldout_split = _heldout_split(config.objects)
     for name, proposal in proposals:
         hdir = root / "heldout" / name
         datasets[f"heldout/{name}"] = _simulate(
             config, hdir, scenes=config.heldout_scenes, grasps=config.heldout_grasps,
-            proposal=proposal, seed=int(seeds[4]), split=_heldout_split(config.objects),
-            progress=progress)
+            proposal=proposal, seed=int(seeds[4]), split=heldout_split, progress=progress)
         if name not in heldout:
             data = load_dataset(hdir)
             per_scene = data["success"].mean(1)
