@@ -364,17 +364,6 @@ _PLANNERS = ("map6", "map6-ref", "map6-topdown", "map4", "sample6", "best-unifor
              "heuristic", "oracle")
 
 
-def _make_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None,
-                  collision_check: bool = False, model_dir_topdown: Path | None = None):
-    planner = _make_base_planner(name, model_dir, model_dir_4dof,
-                                 model_dir_topdown=model_dir_topdown)
-    if collision_check:
-        from sbi_grasp.collision import CollisionCheckedPlanner
-
-        planner = CollisionCheckedPlanner(planner)
-    return planner
-
-
 def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None, *,
                        model_dir_topdown: Path | None = None, oracle_candidates: int = 50,
                        oracle_from: str | None = None):
@@ -459,8 +448,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None) -> None:
+                 oracle_from=None, backoff=None) -> None:
         self.model_dir = model_dir
+        self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
         self.oracle_candidates = oracle_candidates
@@ -472,9 +462,10 @@ class _VariantPlanners:
                                      oracle_candidates=self.oracle_candidates,
                                      oracle_from=self.oracle_from)
         if variant.collision_check:
-            from sbi_grasp.collision import CollisionCheckedPlanner
+            from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
-            planner = CollisionCheckedPlanner(planner)
+            planner = CollisionCheckedPlanner(
+                planner, backoff=BACKOFF if self.backoff is None else self.backoff)
         if variant.reachability:
             planner = _ReachPerRound(planner)
         return planner
@@ -565,7 +556,12 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "report both")
 @click.option("--collision-check", is_flag=True,
               help="also run every planner with its candidates checked against the observed "
-                   "cloud and the table (predicted-free first), and report both")
+                   "cloud, the completed shapes and the table (predicted-free first, flagged "
+                   "ones backed off along their approach), and report both")
+@click.option("--backoff", type=click.FloatRange(min=0.0, max=0.1), default=0.03,
+              show_default=True,
+              help="with --collision-check: how far (m) a flagged candidate may be moved back "
+                   "along its approach axis to a predicted-free pose (0: reorder only)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -580,7 +576,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, workers, out, per_object) -> None:
+             collision_check, backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -609,9 +605,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              "hand": str(panda_hand().urdf)}
     if oracle_from is not None:
         stamp["oracle_from"] = oracle_from
+    if collision_check:
+        stamp["backoff"] = backoff
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from)
+                               oracle_from, backoff)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

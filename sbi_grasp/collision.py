@@ -24,7 +24,14 @@ depend on the networks; the planners of :mod:`inference.planner` that hold an oc
 offer it as ``occupancy_probability(points, queries)``.
 
 :class:`CollisionCheckedPlanner` applies the checks to any planner: the predicted-free
-candidates come first, in the planner's order, then the others.
+candidates come first, in the planner's order, then the others. A flagged candidate is first
+backed off: moved back along its approach axis (``x - d z_h``, ``d`` in steps of
+``backoff_step`` up to ``backoff``) to the nearest pose predicted free, which keeps its
+orientation and its line of approach. A MAP refined against a learned success probability that
+rises towards the table ends a few millimetres too low on thin, flat objects, its fingertips in
+the table; backing off by the median 7.5 mm such a grasp needs turns it into one the hand can
+close. The backed-off candidates follow the free ones, in the planner's order, and those that
+no step frees come last.
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import numpy as np
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
 
 __all__ = ["hand_boxes", "cloud_collisions", "swept_points", "occupancy_collisions",
-           "CollisionCheckedPlanner", "OccupancyQuery"]
+           "backed_off", "CollisionCheckedPlanner", "OccupancyQuery"]
 
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
 OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -46,6 +53,8 @@ OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
 OCCUPANCY_THRESHOLD, OCCUPANCY_INSET, OCCUPANCY_POINTS = 0.5, 0.0, 2
 #: Points of a batch of grasps × cloud handled at once (memory of the TCP-frame transform).
 _CHUNK = 2_000_000
+#: Defaults of the back-off of flagged candidates: the longest move and its step (m).
+BACKOFF, BACKOFF_STEP = 0.03, 0.0025
 
 
 def hand_boxes(urdf: str | None = None) -> np.ndarray:
@@ -96,6 +105,18 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
         inside = ((local[:, :, None] >= lo) & (local[:, :, None] <= hi)).all(-1).any(-1)
         hits[i:i + step] |= inside.sum(-1) >= min_points
     return hits
+
+
+def backed_off(grasps: Any, distances: Any) -> np.ndarray:
+    """Every grasp ``(N, 7)`` moved back along its approach axis by each distance ``(D,)``:
+    ``(N, D, 7)``, ``x - d R(q) e_z``, the orientation kept."""
+    h = np.asarray(grasps, dtype=np.float64)
+    check_grasps(h)
+    d = np.asarray(distances, dtype=np.float64).reshape(-1)
+    z = quat_to_matrix(h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True))[:, :, 2]
+    out = np.repeat(h[:, None], len(d), axis=1)
+    out[..., :3] -= d[None, :, None] * z[:, None]
+    return out
 
 
 def _check_cloud_and_grasps(points: Any, grasps: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -206,18 +227,29 @@ class CollisionCheckedPlanner:
             only.
         occupancy_threshold, occupancy_points, occupancy_inset, spacing: ``threshold``,
             ``min_points``, ``inset`` and ``spacing`` of :func:`occupancy_collisions`.
+        backoff, backoff_step: the longest move of a flagged candidate back along its
+            approach axis and its step (module notes); ``backoff=0`` only reorders.
 
     Attributes:
-        last: of the last plan, ``collides`` (bool per candidate, in the planner's order),
-            ``cloud`` and ``occupancy`` (each check's own flags; ``None`` without a query) and
-            ``first_choice_free``.
+        last: of the last plan, ``collides`` (bool per candidate, in the planner's order, as
+            planned), ``cloud`` and ``occupancy`` (each check's own flags; ``None`` without a
+            query), ``backoff`` (distance each candidate was moved, ``nan`` where no step
+            freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
+            as planned), ``backed_off`` (flagged ones a back-off freed), ``chosen``, what the
+            first returned candidate is (``"free"``, ``"backed_off"`` or ``"flagged"``), and
+            ``chosen_backoff``, how far it was moved (``None`` when flagged).
     """
 
     def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
                  occupancy: OccupancyQuery | bool | None = None,
                  occupancy_threshold: float = OCCUPANCY_THRESHOLD,
                  occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
-                 spacing: float = 0.01) -> None:
+                 spacing: float = 0.01, backoff: float = BACKOFF,
+                 backoff_step: float = BACKOFF_STEP) -> None:
+        if not (np.isfinite(backoff) and backoff >= 0):
+            raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
+        if not (np.isfinite(backoff_step) and backoff_step > 0):
+            raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
         self.planner = planner
         self.boxes = hand_boxes(urdf)
         self.min_points = min_points
@@ -236,6 +268,7 @@ class CollisionCheckedPlanner:
         self.occupancy_points = occupancy_points
         self.occupancy_inset = occupancy_inset
         self.spacing = spacing
+        self.backoff, self.backoff_step = float(backoff), float(backoff_step)
         check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
         self.last: dict = {}
@@ -244,18 +277,88 @@ class CollisionCheckedPlanner:
         grasps = np.asarray(self.planner.plan(points, rng))
         if len(grasps) == 0:
             return grasps
-        cloud = cloud_collisions(points, grasps, self.boxes, min_points=self.min_points)
-        occupied = None
-        if self.occupancy is not None:
-            occupied = occupancy_collisions(
-                self.occupancy, points, grasps, self.boxes, spacing=self.spacing,
-                inset=self.occupancy_inset, threshold=self.occupancy_threshold,
-                min_points=self.occupancy_points)
+        cloud, occupied = self._flags(points, grasps)
         hits = cloud if occupied is None else cloud | occupied
-        order = np.concatenate([np.flatnonzero(~hits), np.flatnonzero(hits)])
-        self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied,
-                     "first_choice_free": not bool(hits[0])}
-        return grasps[order]
+        moved = np.where(hits, np.nan, 0.0)
+        out = grasps.copy()
+        if hits.any() and self.backoff > 0:
+            flagged = np.flatnonzero(hits)
+            fixed, dist = self._back_off(points, grasps[flagged])
+            found = np.isfinite(dist)
+            out[flagged[found]] = fixed[found]
+            moved[flagged] = dist
+        repaired = hits & np.isfinite(moved)
+        order = np.concatenate([np.flatnonzero(~hits), np.flatnonzero(repaired),
+                                np.flatnonzero(hits & ~repaired)])
+        chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
+        self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
+                     "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
+                     "backed_off": int(repaired.sum()), "chosen": chosen,
+                     "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
+                                        else None)}
+        return out[order]
+
+    def _flags(self, points: np.ndarray,
+               grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Each check's flags of ``grasps``: the cloud and table, and the occupancy (or None)."""
+        cloud = cloud_collisions(points, grasps, self.boxes, min_points=self.min_points)
+        if self.occupancy is None:
+            return cloud, None
+        occupied = occupancy_collisions(
+            self.occupancy, points, grasps, self.boxes, spacing=self.spacing,
+            inset=self.occupancy_inset, threshold=self.occupancy_threshold,
+            min_points=self.occupancy_points)
+        return cloud, occupied
+
+    def _back_off(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nearest predicted-free pose of each flagged grasp along its approach axis.
+
+        The cheap cloud and table test runs on every step at once. The occupancy query (the
+        costly one) first on each grasp's nearest cloud-free step, which is usually free; where
+        the completed shapes are in the way, on its farthest, then by bisection between the two
+        (moving back frees the hand more and more), a handful of batched queries in all. Steps
+        that leave the workspace are skipped. Returns the moved grasps ``(N, 7)`` and their
+        distances ``(N,)``, ``nan`` where no step is free.
+        """
+        steps = np.arange(1, int(np.floor(self.backoff / self.backoff_step + 1e-9)) + 1)
+        d = steps * self.backoff_step
+        n = len(grasps)
+        cand = backed_off(grasps, d)  # (N, D, 7)
+        ok = ((cand[..., :3] >= 0.0) & (cand[..., :3] <= WORKSPACE_SIZE)).all(-1)
+        if ok.any():
+            ok[ok] = ~cloud_collisions(points, cand[ok], self.boxes, min_points=self.min_points)
+        free = [np.flatnonzero(row) for row in ok]  # cloud-free steps of each grasp
+        best = np.full(n, -1)  # index into free[r] of the nearest free step found, -1: none
+        if self.occupancy is None:
+            best = np.array([0 if len(f) else -1 for f in free])
+        else:
+            lo, hi = np.full(n, -1), np.full(n, -1)  # last occupied / first free position
+            probe = {r: 0 for r in range(n) if len(free[r])}
+            while probe:
+                rows = np.fromiter(probe, int)
+                cols = np.array([free[r][probe[r]] for r in rows])
+                occupied = occupancy_collisions(
+                    self.occupancy, points, cand[rows, cols], self.boxes, spacing=self.spacing,
+                    inset=self.occupancy_inset, threshold=self.occupancy_threshold,
+                    min_points=self.occupancy_points)
+                nxt = {}
+                for r, o in zip(rows, occupied, strict=True):
+                    if o:
+                        lo[r] = probe[r]
+                    else:
+                        hi[r] = probe[r]
+                    if hi[r] < 0 and lo[r] < len(free[r]) - 1:
+                        nxt[r] = len(free[r]) - 1  # is any step free at all?
+                    elif hi[r] >= 0 and hi[r] - lo[r] > 1:
+                        nxt[r] = (lo[r] + hi[r]) // 2
+                probe = nxt
+            best = hi
+        dist = np.full(n, np.nan)
+        out = grasps.astype(np.float64).copy()
+        for r in np.flatnonzero(best >= 0):
+            j = free[r][best[r]]
+            dist[r], out[r] = d[j], cand[r, j]
+        return out, dist
 
     def close(self) -> None:
         close = getattr(self.planner, "close", None)

@@ -37,8 +37,13 @@ def test_short_evaluation_with_the_shipped_model(tmp_path):
     res = _run(["evaluate", "--planner", "map6", "--planner", "heuristic", "--rounds", "2",
                 "--n-objects", "2", "--collision-check", "--out", str(out)], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
-    results = json.loads(out.read_text())["results"]
+    summary = json.loads(out.read_text())
+    results = summary["results"]
     assert results["heuristic+cc"]["planner"].endswith("+ cloud check")
+    assert summary["models"]["backoff"] == 0.03
+    checked = [a["info"] for x in results["map6+cc"]["seeds"][0]["rounds"] for a in x["attempts"]]
+    assert checked and all(i["chosen"] in ("free", "backed_off", "flagged") for i in checked)
+    assert all((i["chosen"] == "backed_off") == ((i["chosen_backoff"] or 0) > 0) for i in checked)
     for name in ("map6", "heuristic", "map6+cc", "heuristic+cc"):
         r = results[name]
         rounds = r["seeds"][0]["rounds"]

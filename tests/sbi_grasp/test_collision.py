@@ -9,6 +9,7 @@ import trimesh
 
 from sbi_grasp.collision import (
     CollisionCheckedPlanner,
+    backed_off,
     cloud_collisions,
     hand_boxes,
     occupancy_collisions,
@@ -103,12 +104,96 @@ def test_checked_planner_puts_free_candidates_first(block_scene):
                        _top_down(0.15, 0.15, top - 0.02),    # free
                        _top_down(0.25, 0.25, TABLE_HEIGHT + 0.01),  # collides (table)
                        _top_down(0.25, 0.25, TABLE_HEIGHT + 0.06)])  # free
-    planner = CollisionCheckedPlanner(_Fixed(ranked))
+    planner = CollisionCheckedPlanner(_Fixed(ranked), backoff=0.0)
     out = planner.plan(cloud, np.random.default_rng(0))
     np.testing.assert_array_equal(out, ranked[[1, 3, 0, 2]])
     assert planner.last["first_choice_free"] is False
+    assert planner.last["free"] == 2 and planner.last["chosen"] == "free"
     assert planner.name == "fixed + cloud check"
     assert len(CollisionCheckedPlanner(_Fixed(np.zeros((0, 7)))).plan(cloud, None)) == 0
+
+
+def test_backed_off_moves_along_the_approach_axis():
+    rng = np.random.default_rng(3)
+    q = rng.normal(size=(4, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    h = np.concatenate([rng.uniform(0.1, 0.2, (4, 3)), q], axis=1)
+    moved = backed_off(h, [0.0, 0.01, 0.02])
+    assert moved.shape == (4, 3, 7)
+    np.testing.assert_array_equal(moved[..., 3:], np.repeat(h[:, None, 3:], 3, axis=1))
+    np.testing.assert_allclose(moved[:, 0], h)
+    step = moved[:, 2, :3] - moved[:, 1, :3]
+    np.testing.assert_allclose(np.linalg.norm(step, axis=1), 0.01, atol=1e-12)
+    # Backwards: against the hand's z axis, the direction the approach moves the hand.
+    z = np.array([trimesh.transformations.quaternion_matrix(np.roll(g[3:], 1))[:3, 2]
+                  for g in h])
+    np.testing.assert_allclose((step * z).sum(1), -0.01, atol=1e-12)
+
+
+def test_flagged_candidates_are_backed_off_to_the_nearest_free_pose(block_scene):
+    """A top-down grasp 2 cm above the table, its fingers straddling the 6 cm block, has its
+    fingertips 6 mm in the table and its palm in the block's top: it is backed off to the first
+    2.5 mm step at which the swept hand clears both. The simulator fails the original on the
+    approach and lifts the block with the backed-off one."""
+    world, block, cloud = block_scene
+    low = _top_down(*CENTRE[:2], TABLE_HEIGHT + 0.02)
+    free = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.06)
+    planner = CollisionCheckedPlanner(_Fixed(np.stack([low, free])), occupancy=False)
+    out = planner.plan(cloud, np.random.default_rng(0))
+    np.testing.assert_array_equal(out[0], free)  # the free candidate still comes first
+    boxes = hand_boxes()
+    tip, palm = boxes[:, 1, 2].max(), boxes[0, 1, 2]  # fingertips and palm face, along z_h
+    need = max(TABLE_HEIGHT + tip - low[2], TABLE_HEIGHT + 2 * HALF[2] - (low[2] - palm))
+    expected = np.ceil(need / 0.0025 - 1e-9) * 0.0025
+    assert planner.last["backoff"][0] == pytest.approx(expected)
+    np.testing.assert_allclose(out[1, :3], low[:3] + [0, 0, expected], atol=1e-12)
+    np.testing.assert_array_equal(out[1, 3:], low[3:])
+    assert not cloud_collisions(cloud, out[1:2])[0]
+    assert cloud_collisions(cloud, out[1:2] - [0, 0, 0.0025, 0, 0, 0, 0])[0]  # the nearest
+    assert planner.last["free"] == 1 and planner.last["backed_off"] == 1
+
+    # The first choice when nothing is free as planned; nothing moves with backoff=0.
+    only = CollisionCheckedPlanner(_Fixed(low[None]), occupancy=False)
+    np.testing.assert_allclose(only.plan(cloud, None)[0], out[1])
+    assert only.last["chosen"] == "backed_off"
+    assert only.last["chosen_backoff"] == pytest.approx(expected)
+    short = CollisionCheckedPlanner(_Fixed(low[None]), occupancy=False, backoff=0.01)
+    np.testing.assert_array_equal(short.plan(cloud, None)[0], low)  # 1 cm is not enough
+    assert short.last["chosen"] == "flagged" and np.isnan(short.last["backoff"][0])
+    assert short.last["chosen_backoff"] is None
+
+    sim = GraspSimulator(world)
+    res = sim.execute(np.stack([low, out[1]]), [block], finger_force=20.0, lateral_friction=1.0,
+                      spinning_friction=0.1)
+    reasons = [REASONS[r] for r in res.reason]
+    assert reasons[0] in ("collision_pregrasp", "collision_approach")
+    assert reasons[1] == "success"
+
+
+def test_backoff_consults_the_completed_shapes(block_scene):
+    """Where the completed shapes fill the cloud-free steps, the nearest step they leave free is
+    taken (found by bisection): here a phantom slab 3.5 cm thick that the cloud does not see."""
+    _, _, cloud = block_scene
+    low = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.01)
+    ceiling = TABLE_HEIGHT + 0.035
+
+    def phantom(_, queries):
+        q = np.asarray(queries)
+        near = (np.abs(q[:, 0] - 0.25) < 0.05) & (np.abs(q[:, 1] - 0.25) < 0.12)
+        return (near & (q[:, 2] < ceiling)).astype(float)
+
+    plain = CollisionCheckedPlanner(_Fixed(low[None]), occupancy=False)
+    seen = CollisionCheckedPlanner(_Fixed(low[None]), occupancy=phantom, backoff=0.06)
+    a, b = plain.plan(cloud, None)[0], seen.plan(cloud, None)[0]
+    assert seen.last["chosen"] == "backed_off" and b[2] > a[2] + 0.03
+    step = np.array([0, 0, 0.0025, 0, 0, 0, 0])
+    assert not occupancy_collisions(phantom, cloud, b[None])[0]
+    assert occupancy_collisions(phantom, cloud, (b - step)[None])[0]  # the nearest free step
+    assert b[2] - hand_boxes()[:, 1, 2].max() >= ceiling - 1e-9
+    # Farther than the back-off reaches: the candidate stays flagged.
+    short = CollisionCheckedPlanner(_Fixed(low[None]), occupancy=phantom, backoff=0.03)
+    np.testing.assert_array_equal(short.plan(cloud, None)[0], low)
+    assert short.last["chosen"] == "flagged"
 
 
 def test_bad_input_is_refused(block_scene):
@@ -124,6 +209,10 @@ def test_bad_input_is_refused(block_scene):
         cloud_collisions(cloud, g, min_points=0)
     with pytest.raises(ValueError, match="boxes"):
         cloud_collisions(cloud, g, boxes=np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="backoff must"):
+        CollisionCheckedPlanner(_Fixed(g), backoff=-0.01)
+    with pytest.raises(ValueError, match="backoff_step"):
+        CollisionCheckedPlanner(_Fixed(g), backoff_step=0.0)
 
 
 # ---------------------------------------------------------------------------- occupancy term
@@ -168,11 +257,15 @@ def test_occupancy_term_catches_what_the_camera_did_not_see(hidden_scene):
         return occupancy_labels(meshes, queries).astype(float)
 
     np.testing.assert_array_equal(occupancy_collisions(truth, cloud, grasps), [True, False])
-    ranked = CollisionCheckedPlanner(_Fixed(grasps), occupancy=truth)
+    ranked = CollisionCheckedPlanner(_Fixed(grasps), occupancy=truth, backoff=0.0)
     np.testing.assert_array_equal(ranked.plan(cloud, None), grasps[[1, 0]])
     assert ranked.name == "fixed + cloud + occupancy check"
     np.testing.assert_array_equal(ranked.last["occupancy"], [True, False])
     np.testing.assert_array_equal(ranked.last["cloud"], [False, False])
+    # Backed off, the finger clears the hidden cube: by its completed shape, not by the cloud.
+    moved = CollisionCheckedPlanner(_Fixed(grasps), occupancy=truth).plan(cloud, None)
+    np.testing.assert_array_equal(moved[0], grasps[1])
+    assert moved[1, 2] > grasps[0, 2] and not occupancy_collisions(truth, cloud, moved[1:])[0]
 
 
 def test_swept_points_fill_the_swept_boxes():
