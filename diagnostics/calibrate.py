@@ -330,8 +330,10 @@ def plot_coverage_rounds(result: Mapping[str, Any]):
         ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="credibility level",
                ylabel="expected coverage", title=f"round {r['round']}: p̂{r['round']}")
         ax.legend(fontsize=7, loc="upper left")
-    fig.suptitle("coverage on fresh held-out scenes (band: bootstrap over scenes, 95 %; "
-                 "thin: members; above the diagonal = conservative)", fontsize=9)
+    # One panel is too narrow for the caption on one line.
+    sep = "\n" if len(rounds) < 2 else " "
+    fig.suptitle(f"coverage on fresh held-out scenes{sep}(band: bootstrap over scenes, 95 %; "
+                 f"thin: members;{sep}above the diagonal = conservative)", fontsize=9)
     return fig
 
 

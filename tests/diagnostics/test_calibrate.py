@@ -160,3 +160,22 @@ def test_signed_area_interval_covers_an_exact_curve_and_excludes_a_biased_one():
                                    groups, levels, n_boot=300, rng=rng)
         assert biased["area_high"] < 0
     assert held >= 24
+
+
+@pytest.mark.parametrize("n_rounds", [1, 2])
+def test_coverage_figure_caption_fits_the_figure(n_rounds):
+    from diagnostics.calibrate import plot_coverage_rounds
+
+    levels = np.linspace(0, 1, 11)
+    curve = {"levels": levels, "coverage": levels, "truths": 10}
+    rounds = [{"round": k, "members": [dict(curve)], "control": dict(curve),
+               "ensemble": {**curve, "band_low": levels - 0.05, "band_high": levels + 0.05,
+                            "signed_area": 0.0}} for k in range(n_rounds)]
+    fig = plot_coverage_rounds({"rounds": rounds})
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    box = fig._suptitle.get_window_extent(canvas.get_renderer())
+    width = fig.get_figwidth() * fig.dpi
+    assert box.x0 >= 0 and box.x1 <= width, (box, width)
