@@ -245,9 +245,15 @@ class CollisionCheckedPlanner:
                  occupancy_threshold: float = OCCUPANCY_THRESHOLD,
                  occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
                  spacing: float = 0.01, backoff: float = BACKOFF,
-                 backoff_step: float = BACKOFF_STEP) -> None:
+                 backoff_step: float = BACKOFF_STEP, advance: float = 0.0,
+                 backoff_order: str = "rank") -> None:
+        if backoff_order not in ("rank", "distance"):
+            raise ValueError(f"backoff_order must be 'rank' or 'distance', got {backoff_order!r}")
+        self.backoff_order = backoff_order
         if not (np.isfinite(backoff) and backoff >= 0):
             raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
+        if not (np.isfinite(advance) and advance >= 0):
+            raise ValueError(f"advance must be a non-negative distance, got {advance}")
         if not (np.isfinite(backoff_step) and backoff_step > 0):
             raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
         self.planner = planner
@@ -269,6 +275,7 @@ class CollisionCheckedPlanner:
         self.occupancy_inset = occupancy_inset
         self.spacing = spacing
         self.backoff, self.backoff_step = float(backoff), float(backoff_step)
+        self.advance = float(advance)
         check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
         self.last: dict = {}
@@ -287,9 +294,14 @@ class CollisionCheckedPlanner:
             found = np.isfinite(dist)
             out[flagged[found]] = fixed[found]
             moved[flagged] = dist
+        if self.advance > 0 and not hits.all():
+            free = np.flatnonzero(~hits)
+            out[free], moved[free] = self._advance(points, grasps[free])
         repaired = hits & np.isfinite(moved)
-        order = np.concatenate([np.flatnonzero(~hits), np.flatnonzero(repaired),
-                                np.flatnonzero(hits & ~repaired)])
+        rep = np.flatnonzero(repaired)
+        if self.backoff_order == "distance":
+            rep = rep[np.argsort(moved[rep], kind="stable")]
+        order = np.concatenate([np.flatnonzero(~hits), rep, np.flatnonzero(hits & ~repaired)])
         chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
                      "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
@@ -311,53 +323,82 @@ class CollisionCheckedPlanner:
         return cloud, occupied
 
     def _back_off(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The nearest predicted-free pose of each flagged grasp along its approach axis.
+        """The nearest predicted-free pose of each flagged grasp back along its approach axis.
 
-        The cheap cloud and table test runs on every step at once. The occupancy query (the
-        costly one) first on each grasp's nearest cloud-free step, which is usually free; where
-        the completed shapes are in the way, on its farthest, then by bisection between the two
-        (moving back frees the hand more and more), a handful of batched queries in all. Steps
-        that leave the workspace are skipped. Returns the moved grasps ``(N, 7)`` and their
-        distances ``(N,)``, ``nan`` where no step is free.
+        Steps that leave the workspace or that the cheap cloud and table test flags are
+        skipped; among the others the occupancy query finds the nearest free one
+        (:meth:`_first_free`). Returns the moved grasps ``(N, 7)`` and their distances ``(N,)``,
+        ``nan`` where no step is free.
         """
-        steps = np.arange(1, int(np.floor(self.backoff / self.backoff_step + 1e-9)) + 1)
-        d = steps * self.backoff_step
-        n = len(grasps)
-        cand = backed_off(grasps, d)  # (N, D, 7)
+        d = self._steps(self.backoff)
+        cand, ok = self._cloud_free(points, grasps, d)
+        first = self._first_free(points, cand, [np.flatnonzero(row) for row in ok])
+        return self._moved(grasps, cand, d, first)
+
+    def _advance(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The deepest predicted-free pose of each free grasp forward along its approach axis,
+        every step on the way free too; distances ``(N,)`` negative, 0 where none is free."""
+        d = -self._steps(self.advance)
+        cand, ok = self._cloud_free(points, grasps, d)
+        reach = np.where(ok.all(1), ok.shape[1], ok.argmin(1))  # the cloud-free prefix
+        out, dist = self._moved(grasps, cand, d,
+                                self._first_free(points, cand,
+                                                 [np.arange(m)[::-1] for m in reach]))
+        return out, np.nan_to_num(dist, nan=0.0)
+
+    def _steps(self, length: float) -> np.ndarray:
+        return self.backoff_step * np.arange(
+            1, int(np.floor(length / self.backoff_step + 1e-9)) + 1)
+
+    def _cloud_free(self, points: np.ndarray, grasps: np.ndarray,
+                    d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every grasp moved by each distance ``(N, D, 7)``, and which of them stay in the
+        workspace and pass the cloud and table test ``(N, D)``."""
+        cand = backed_off(grasps, d)
         ok = ((cand[..., :3] >= 0.0) & (cand[..., :3] <= WORKSPACE_SIZE)).all(-1)
         if ok.any():
             ok[ok] = ~cloud_collisions(points, cand[ok], self.boxes, min_points=self.min_points)
-        free = [np.flatnonzero(row) for row in ok]  # cloud-free steps of each grasp
-        best = np.full(n, -1)  # index into free[r] of the nearest free step found, -1: none
+        return cand, ok
+
+    def _first_free(self, points: np.ndarray, cand: np.ndarray,
+                    positions: list[np.ndarray]) -> np.ndarray:
+        """For each row ``r``, the first of the steps ``positions[r]`` (indices into ``cand``'s
+        second axis) that the occupancy query leaves free (-1: none); the steps are ordered so that
+        the hand is freer and freer along them. The first step is queried first (usually free),
+        then the last (is any free?), then bisection between: a handful of batched queries."""
+        n = len(positions)
         if self.occupancy is None:
-            best = np.array([0 if len(f) else -1 for f in free])
-        else:
-            lo, hi = np.full(n, -1), np.full(n, -1)  # last occupied / first free position
-            probe = {r: 0 for r in range(n) if len(free[r])}
-            while probe:
-                rows = np.fromiter(probe, int)
-                cols = np.array([free[r][probe[r]] for r in rows])
-                occupied = occupancy_collisions(
-                    self.occupancy, points, cand[rows, cols], self.boxes, spacing=self.spacing,
-                    inset=self.occupancy_inset, threshold=self.occupancy_threshold,
-                    min_points=self.occupancy_points)
-                nxt = {}
-                for r, o in zip(rows, occupied, strict=True):
-                    if o:
-                        lo[r] = probe[r]
-                    else:
-                        hi[r] = probe[r]
-                    if hi[r] < 0 and lo[r] < len(free[r]) - 1:
-                        nxt[r] = len(free[r]) - 1  # is any step free at all?
-                    elif hi[r] >= 0 and hi[r] - lo[r] > 1:
-                        nxt[r] = (lo[r] + hi[r]) // 2
-                probe = nxt
-            best = hi
-        dist = np.full(n, np.nan)
+            return np.array([pos[0] if len(pos) else -1 for pos in positions], dtype=int)
+        lo, hi = np.full(n, -1), np.full(n, -1)  # last occupied / first free position
+        probe = {r: 0 for r in range(n) if len(positions[r])}
+        while probe:
+            rows = np.fromiter(probe, int)
+            cols = np.array([positions[r][probe[r]] for r in rows])
+            occupied = occupancy_collisions(
+                self.occupancy, points, cand[rows, cols], self.boxes, spacing=self.spacing,
+                inset=self.occupancy_inset, threshold=self.occupancy_threshold,
+                min_points=self.occupancy_points)
+            nxt = {}
+            for r, o in zip(rows, occupied, strict=True):
+                if o:
+                    lo[r] = probe[r]
+                else:
+                    hi[r] = probe[r]
+                if hi[r] < 0 and lo[r] < len(positions[r]) - 1:
+                    nxt[r] = len(positions[r]) - 1
+                elif hi[r] >= 0 and hi[r] - lo[r] > 1:
+                    nxt[r] = (lo[r] + hi[r]) // 2
+            probe = nxt
+        return np.array([positions[r][hi[r]] if hi[r] >= 0 else -1 for r in range(n)],
+                        dtype=int)
+
+    @staticmethod
+    def _moved(grasps: np.ndarray, cand: np.ndarray, d: np.ndarray, first: np.ndarray,
+               ) -> tuple[np.ndarray, np.ndarray]:
+        dist = np.full(len(grasps), np.nan)
         out = grasps.astype(np.float64).copy()
-        for r in np.flatnonzero(best >= 0):
-            j = free[r][best[r]]
-            dist[r], out[r] = d[j], cand[r, j]
+        for r in np.flatnonzero(first >= 0):
+            dist[r], out[r] = d[first[r]], cand[r, first[r]]
         return out, dist
 
     def close(self) -> None:
