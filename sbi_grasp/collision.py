@@ -30,8 +30,9 @@ backed off: moved back along its approach axis (``x - d z_h``, ``d`` in steps of
 orientation and its line of approach. A MAP refined against a learned success probability that
 rises towards the table ends a few millimetres too low on thin, flat objects, its fingertips in
 the table; backing off by the median 7.5 mm such a grasp needs turns it into one the hand can
-close. The backed-off candidates follow the free ones, in the planner's order, and those that
-no step frees come last.
+close. The backed-off candidates follow the free ones, the shortest move first (it stays
+nearest to what the planner chose; on unseen objects this order lifted 4 points more than the
+planner's), and those that no step frees come last.
 """
 
 from __future__ import annotations
@@ -245,15 +246,9 @@ class CollisionCheckedPlanner:
                  occupancy_threshold: float = OCCUPANCY_THRESHOLD,
                  occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
                  spacing: float = 0.01, backoff: float = BACKOFF,
-                 backoff_step: float = BACKOFF_STEP, advance: float = 0.0,
-                 backoff_order: str = "rank") -> None:
-        if backoff_order not in ("rank", "distance"):
-            raise ValueError(f"backoff_order must be 'rank' or 'distance', got {backoff_order!r}")
-        self.backoff_order = backoff_order
+                 backoff_step: float = BACKOFF_STEP) -> None:
         if not (np.isfinite(backoff) and backoff >= 0):
             raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
-        if not (np.isfinite(advance) and advance >= 0):
-            raise ValueError(f"advance must be a non-negative distance, got {advance}")
         if not (np.isfinite(backoff_step) and backoff_step > 0):
             raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
         self.planner = planner
@@ -275,7 +270,6 @@ class CollisionCheckedPlanner:
         self.occupancy_inset = occupancy_inset
         self.spacing = spacing
         self.backoff, self.backoff_step = float(backoff), float(backoff_step)
-        self.advance = float(advance)
         check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
         self.last: dict = {}
@@ -294,13 +288,9 @@ class CollisionCheckedPlanner:
             found = np.isfinite(dist)
             out[flagged[found]] = fixed[found]
             moved[flagged] = dist
-        if self.advance > 0 and not hits.all():
-            free = np.flatnonzero(~hits)
-            out[free], moved[free] = self._advance(points, grasps[free])
         repaired = hits & np.isfinite(moved)
         rep = np.flatnonzero(repaired)
-        if self.backoff_order == "distance":
-            rep = rep[np.argsort(moved[rep], kind="stable")]
+        rep = rep[np.argsort(moved[rep], kind="stable")]  # the shortest move first
         order = np.concatenate([np.flatnonzero(~hits), rep, np.flatnonzero(hits & ~repaired)])
         chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
@@ -334,17 +324,6 @@ class CollisionCheckedPlanner:
         cand, ok = self._cloud_free(points, grasps, d)
         first = self._first_free(points, cand, [np.flatnonzero(row) for row in ok])
         return self._moved(grasps, cand, d, first)
-
-    def _advance(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The deepest predicted-free pose of each free grasp forward along its approach axis,
-        every step on the way free too; distances ``(N,)`` negative, 0 where none is free."""
-        d = -self._steps(self.advance)
-        cand, ok = self._cloud_free(points, grasps, d)
-        reach = np.where(ok.all(1), ok.shape[1], ok.argmin(1))  # the cloud-free prefix
-        out, dist = self._moved(grasps, cand, d,
-                                self._first_free(points, cand,
-                                                 [np.arange(m)[::-1] for m in reach]))
-        return out, np.nan_to_num(dist, nan=0.0)
 
     def _steps(self, length: float) -> np.ndarray:
         return self.backoff_step * np.arange(

@@ -170,37 +170,17 @@ def test_flagged_candidates_are_backed_off_to_the_nearest_free_pose(block_scene)
     assert reasons[1] == "success"
 
 
-def test_backed_off_candidates_in_rank_or_distance_order(block_scene):
+def test_backed_off_candidates_shortest_move_first(block_scene):
+    """Of two flagged candidates, the one that needs the shorter move goes first: the nearer a
+    backed-off grasp stays to what the planner chose, the likelier it closes on the object."""
     _, _, cloud = block_scene
     deep = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.005)  # needs 2.25 cm
     shallow = _top_down(0.25, 0.20, TABLE_HEIGHT + 0.02)  # needs 7.5 mm
-    ranked = np.stack([deep, shallow])
-    by_rank = CollisionCheckedPlanner(_Fixed(ranked), occupancy=False)
-    by_distance = CollisionCheckedPlanner(_Fixed(ranked), occupancy=False,
-                                          backoff_order="distance")
-    a, b = by_rank.plan(cloud, None), by_distance.plan(cloud, None)
-    np.testing.assert_allclose(a[::-1], b)
-    assert a[0, 1] == 0.25 and b[0, 1] == 0.20
-    assert by_distance.last["chosen_backoff"] < by_rank.last["chosen_backoff"]
-    with pytest.raises(ValueError, match="backoff_order"):
-        CollisionCheckedPlanner(_Fixed(ranked), backoff_order="nearest")
-
-
-def test_advance_moves_free_candidates_as_deep_as_stays_free(block_scene):
-    """A top-down grasp with the fingers just over the block's top half goes down its approach
-    until one more step would put the palm on the block."""
-    world, block, cloud = block_scene
-    high = _top_down(*CENTRE[:2], TABLE_HEIGHT + 0.051)
-    planner = CollisionCheckedPlanner(_Fixed(high[None]), occupancy=False, advance=0.03)
-    deep = planner.plan(cloud, None)[0]
-    moved = planner.last["backoff"][0]
-    assert planner.last["chosen"] == "free" and moved <= -0.005
-    np.testing.assert_allclose(deep[:3], high[:3] + [0, 0, moved], atol=1e-12)
-    step = np.array([0, 0, 0.0025, 0, 0, 0, 0])
-    assert not cloud_collisions(cloud, deep[None])[0]
-    assert cloud_collisions(cloud, (deep - step)[None])[0]  # one more step hits the block
-    unmoved = CollisionCheckedPlanner(_Fixed(high[None]), occupancy=False).plan(cloud, None)
-    np.testing.assert_array_equal(unmoved[0], high)  # advance is off by default
+    planner = CollisionCheckedPlanner(_Fixed(np.stack([deep, shallow])), occupancy=False)
+    out = planner.plan(cloud, None)
+    assert out[0, 1] == 0.20 and out[1, 1] == 0.25
+    np.testing.assert_allclose(planner.last["backoff"], [0.0225, 0.0075], atol=1e-12)
+    assert planner.last["chosen_backoff"] == pytest.approx(0.0075)
 
 
 def test_backoff_consults_the_completed_shapes(block_scene):
@@ -244,8 +224,6 @@ def test_bad_input_is_refused(block_scene):
         cloud_collisions(cloud, g, boxes=np.zeros((2, 3)))
     with pytest.raises(ValueError, match="backoff must"):
         CollisionCheckedPlanner(_Fixed(g), backoff=-0.01)
-    with pytest.raises(ValueError, match="advance must"):
-        CollisionCheckedPlanner(_Fixed(g), advance=-0.01)
     with pytest.raises(ValueError, match="backoff_step"):
         CollisionCheckedPlanner(_Fixed(g), backoff_step=0.0)
 
