@@ -448,9 +448,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None, centre=False) -> None:
+                 oracle_from=None, backoff=None) -> None:
         self.model_dir = model_dir
-        self.backoff, self.centre = backoff, centre
+        self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
         self.oracle_candidates = oracle_candidates
@@ -461,10 +461,6 @@ class _VariantPlanners:
                                      model_dir_topdown=self.model_dir_topdown,
                                      oracle_candidates=self.oracle_candidates,
                                      oracle_from=self.oracle_from)
-        if self.centre and variant.planner != "oracle":
-            from sbi_grasp.centring import CentredPlanner
-
-            planner = CentredPlanner(planner)
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
@@ -566,9 +562,6 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
                    "along its approach axis to a predicted-free pose (0: reorder only)")
-@click.option("--centre", is_flag=True,
-              help="move every planner's candidates along the fingers' width to the middle of "
-                   "what they close on (sbi_grasp.centring), before any check")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -583,7 +576,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, backoff, centre, workers, out, per_object) -> None:
+             collision_check, backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -614,11 +607,9 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
-    if centre:
-        stamp["centre"] = True
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, centre)
+                               oracle_from, backoff)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})
