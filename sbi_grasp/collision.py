@@ -320,24 +320,18 @@ class CollisionCheckedPlanner:
         (:meth:`_first_free`). Returns the moved grasps ``(N, 7)`` and their distances ``(N,)``,
         ``nan`` where no step is free.
         """
-        d = self._steps(self.backoff)
-        cand, ok = self._cloud_free(points, grasps, d)
-        first = self._first_free(points, cand, [np.flatnonzero(row) for row in ok])
-        return self._moved(grasps, cand, d, first)
-
-    def _steps(self, length: float) -> np.ndarray:
-        return self.backoff_step * np.arange(
-            1, int(np.floor(length / self.backoff_step + 1e-9)) + 1)
-
-    def _cloud_free(self, points: np.ndarray, grasps: np.ndarray,
-                    d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every grasp moved by each distance ``(N, D, 7)``, and which of them stay in the
-        workspace and pass the cloud and table test ``(N, D)``."""
-        cand = backed_off(grasps, d)
+        d = self.backoff_step * np.arange(
+            1, int(np.floor(self.backoff / self.backoff_step + 1e-9)) + 1)
+        cand = backed_off(grasps, d)  # (N, D, 7)
         ok = ((cand[..., :3] >= 0.0) & (cand[..., :3] <= WORKSPACE_SIZE)).all(-1)
         if ok.any():
             ok[ok] = ~cloud_collisions(points, cand[ok], self.boxes, min_points=self.min_points)
-        return cand, ok
+        first = self._first_free(points, cand, [np.flatnonzero(row) for row in ok])
+        dist = np.full(len(grasps), np.nan)
+        out = grasps.astype(np.float64).copy()
+        for r in np.flatnonzero(first >= 0):
+            dist[r], out[r] = d[first[r]], cand[r, first[r]]
+        return out, dist
 
     def _first_free(self, points: np.ndarray, cand: np.ndarray,
                     positions: list[np.ndarray]) -> np.ndarray:
@@ -370,15 +364,6 @@ class CollisionCheckedPlanner:
             probe = nxt
         return np.array([positions[r][hi[r]] if hi[r] >= 0 else -1 for r in range(n)],
                         dtype=int)
-
-    @staticmethod
-    def _moved(grasps: np.ndarray, cand: np.ndarray, d: np.ndarray, first: np.ndarray,
-               ) -> tuple[np.ndarray, np.ndarray]:
-        dist = np.full(len(grasps), np.nan)
-        out = grasps.astype(np.float64).copy()
-        for r in np.flatnonzero(first >= 0):
-            dist[r], out[r] = d[first[r]], cand[r, first[r]]
-        return out, dist
 
     def close(self) -> None:
         close = getattr(self.planner, "close", None)
