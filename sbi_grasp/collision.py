@@ -31,8 +31,9 @@ orientation and its line of approach. A MAP refined against a learned success pr
 rises towards the table ends a few millimetres too low on thin, flat objects, its fingertips in
 the table; backing off by the median 7.5 mm such a grasp needs turns it into one the hand can
 close. The backed-off candidates follow the free ones, the shortest move first (it stays
-nearest to what the planner chose; on unseen objects this order lifted 4 points more than the
-planner's), and those that no step frees come last.
+nearest to what the planner chose; on held-out packed scenes this order lifted GSR by +4.3
+[+1.5, +7.3] points over the planner's, BENCHMARKS.md), and those that no step frees come
+last.
 """
 
 from __future__ import annotations
