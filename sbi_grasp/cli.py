@@ -366,7 +366,7 @@ _PLANNERS = ("map6", "map6-ref", "map6-topdown", "map4", "sample6", "best-unifor
 
 def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None, *,
                        model_dir_topdown: Path | None = None, oracle_candidates: int = 50,
-                       oracle_from: str | None = None):
+                       oracle_from: str | None = None, rank: str = "posterior"):
     from inference.models_store import load_trained
     from inference.planner import (
         BestOfProposalPlanner,
@@ -383,17 +383,18 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
         first = None
         if oracle_from is not None:
             first = _make_base_planner(oracle_from, model_dir, model_dir_4dof,
-                                       model_dir_topdown=model_dir_topdown)
+                                       model_dir_topdown=model_dir_topdown, rank=rank)
         return OraclePlanner(oracle_candidates, planner=first)
     if name == "map4":
         t = load_trained(model_dir_4dof, model="topdown_4dof")
-        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
+        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank, name="MAP 4-DoF")
     if name == "map6-topdown":
         t = load_trained(model_dir_topdown, model="packed_6dof_topdown")
-        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF (approach prior)")
+        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank,
+                          name="MAP 6-DoF (approach prior)")
     t = load_trained(model_dir, model="packed_6dof")
     if name == "map6":
-        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
+        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank, name="MAP 6-DoF")
     if name == "map6-ref":  # the paper's settings: exact p_0 candidates, 100 steps
         return MapPlanner(t.occupancy, t.ratios, t.model, proposal="prior", num_steps=100,
                           patience=None, lr=0.01, trace_free=False,
@@ -448,8 +449,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None) -> None:
+                 oracle_from=None, backoff=None, rank="posterior") -> None:
         self.model_dir = model_dir
+        self.rank = rank
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
@@ -460,7 +462,7 @@ class _VariantPlanners:
         planner = _make_base_planner(variant.planner, self.model_dir, self.model_dir_4dof,
                                      model_dir_topdown=self.model_dir_topdown,
                                      oracle_candidates=self.oracle_candidates,
-                                     oracle_from=self.oracle_from)
+                                     oracle_from=self.oracle_from, rank=self.rank)
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
@@ -471,9 +473,10 @@ class _VariantPlanners:
         return planner
 
 
-def _evaluation_variants(planners, collision_check: bool, require_reachability: bool) -> list:
+def _evaluation_variants(planners, collision_check: bool, require_reachability: bool,
+                         checked_only: bool = False) -> list:
     """The table's rows: every planner, and its checked / reachable variants (not the oracle,
-    which tries its grasps in the simulator)."""
+    which tries its grasps in the simulator); ``checked_only`` drops the unchecked rows."""
     from sbi_grasp.evaluation import Variant
 
     variants = []
@@ -481,7 +484,8 @@ def _evaluation_variants(planners, collision_check: bool, require_reachability: 
         if name == "oracle":
             variants.append(Variant("oracle", name))
             continue
-        for checked in ([False, True] if collision_check else [False]):
+        for checked in ([True] if checked_only else [False, True] if collision_check
+                        else [False]):
             key = f"{name}+cc" if checked else name
             variants.append(Variant(key, name, checked, False))
             if require_reachability:
@@ -558,10 +562,19 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="also run every planner with its candidates checked against the observed "
                    "cloud, the completed shapes and the table (predicted-free first, flagged "
                    "ones backed off along their approach), and report both")
+@click.option("--checked-only", is_flag=True,
+              help="with --collision-check: run only the checked rows (half the time when "
+                   "the unchecked ones are already known)")
 @click.option("--backoff", type=click.FloatRange(min=0.0, max=0.1), default=0.03,
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
                    "along its approach axis to a predicted-free pose (0: reorder only)")
+@click.option("--rank", type=click.Choice(["posterior", "pessimistic"]), default="posterior",
+              show_default=True,
+              help="order of the refined candidates of map6, map6-topdown and map4: by the "
+                   "posterior density they were refined on, or 'pessimistic', by the density "
+                   "with each round's least optimistic ensemble member (map6-ref keeps the "
+                   "paper's posterior order)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -576,7 +589,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, backoff, workers, out, per_object) -> None:
+             collision_check, checked_only, backoff, rank, workers, out,
+             per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -595,21 +609,25 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                            max_consecutive_failures=max_failures,
                            placement_attempts=placement_attempts, scenario=scenario,
                            dynamics=dynamics, allow_contact=allow_contact)
-    variants = _evaluation_variants(planners, collision_check, require_reachability)
+    if checked_only and not collision_check:
+        raise click.UsageError("--checked-only is an option of --collision-check, which is not "
+                               "given")
+    variants = _evaluation_variants(planners, collision_check, require_reachability,
+                                    checked_only)
 
     def path(p):
         return None if p is None else str(Path(p).resolve())
 
     stamp = {"model_dir": path(model_dir), "model_dir_topdown": path(model_dir_topdown),
              "model_dir_4dof": path(model_dir_4dof), "oracle_candidates": oracle_candidates,
-             "hand": str(panda_hand().urdf)}
+             "hand": str(panda_hand().urdf), "rank": rank}
     if oracle_from is not None:
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff)
+                               oracle_from, backoff, rank)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

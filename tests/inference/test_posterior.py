@@ -284,3 +284,58 @@ def test_cuda_without_a_gpu_is_refused_clearly(tmp_path, cloud):
     result = CliRunner().invoke(main, ["--device", "cpu", "plan", str(tmp_path / "cloud.npy"),
                                        "--samples", "0"])
     assert result.exit_code == 0, result.output
+
+
+def test_the_pessimistic_density_is_each_rounds_least_optimistic_member(six, cloud, post):
+    from inference.posterior import GraspPosterior
+    from sbi_grasp.nets.ratio import RatioEnsemble
+
+    c = post.sample_proposal(64, seed=4)
+    with torch.no_grad():
+        full, low = post.log_density(c), post.lower_log_density(c)
+        # The min of the members' log ratios is at most their log mean exp (eq. 11) ...
+        assert bool((low <= full + 1e-5).all())
+        # ... and strictly below it somewhere: the members disagree.
+        assert float((full - low).max()) > 0.1
+        # Written out by hand from each member's own forward pass.
+        h = post.module.to_grasp(c["x"], c["q"])
+        dx, dq = post._site_dists()
+        expect = dx.log_prob(c["x"]) + dq.log_prob(c["q"])
+        for ens in six.ratios:
+            members = torch.stack([m(post.planes, h, 1) for m in ens.members])
+            expect = expect + members.min(0).values
+        torch.testing.assert_close(low, expect, rtol=1e-4, atol=1e-4)
+        # An ensemble of copies of one member has nothing to be pessimistic about.
+        copies = [RatioEnsemble([e.members[0]] * 3) for e in six.ratios]
+        same = GraspPosterior(cloud, six.occupancy, copies, model=six.model)
+        torch.testing.assert_close(same.lower_log_density(c), same.log_density(c),
+                                   rtol=1e-4, atol=1e-4)
+
+
+def test_the_pessimistic_rank_reorders_the_refined_candidates(six, cloud):
+    plain = MapPlanner(six.occupancy, six.ratios)
+    pess = MapPlanner(six.occupancy, six.ratios, rank="pessimistic")
+    a = plain.plan(cloud, np.random.default_rng(7))
+    b = pess.plan(cloud, np.random.default_rng(7))
+    # The same refined candidates (the same seed), in another order.
+    key = lambda g: np.round(g, 5).tobytes()  # noqa: E731
+    assert sorted(map(key, a)) == sorted(map(key, b))
+    scores = pess.last["rank_scores"]
+    assert bool((scores[:-1] >= scores[1:]).all())
+    assert not np.array_equal(a, b)
+    np.testing.assert_allclose(pess.last["grasp"].numpy(), b[0], atol=1e-6)
+    # The scores are the pessimistic density of the returned candidates, in that order.
+    post = six.posterior(cloud)
+    x = torch.as_tensor(b[:, :3], dtype=torch.float32)
+    q = torch.as_tensor(b[:, 3:], dtype=torch.float32)
+    with torch.no_grad():
+        torch.testing.assert_close(post.lower_log_density({"x": x, "q": q}), scores,
+                                   rtol=1e-4, atol=1e-4)
+    # The posterior order is by the density the candidates were refined on.
+    lp = plain.last["log_probs"]
+    assert bool((lp[:-1] >= lp[1:]).all())
+    torch.testing.assert_close(plain.last["rank_scores"], lp)
+    with pytest.raises(ValueError, match="rank must be 'posterior' or 'pessimistic'"):
+        MapPlanner(six.occupancy, six.ratios, rank="optimistic")
+    with pytest.raises(ValueError, match="rank must be"):
+        six.posterior(cloud).map(rank="best")

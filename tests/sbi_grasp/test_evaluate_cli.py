@@ -80,3 +80,21 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     changed = _run([a if a != "prior" else "vgn" for a in args])
     assert changed.exit_code == 1
     assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
+
+
+def test_checked_only_runs_the_checked_rows_and_the_rank_is_stamped(tmp_path):
+    res = _run(["--planner", "heuristic", "--checked-only"])
+    assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
+    res = _run(["--planner", "map6", "--rank", "greedy"])
+    assert res.exit_code == 2 and "Invalid value for '--rank'" in res.output
+    out = tmp_path / "eval.json"
+    args = ["--planner", "map6", "--planner", "heuristic", "--collision-check", "--checked-only",
+            "--rank", "pessimistic", "--rounds", "1", "--n-objects", "1", "--out", str(out)]
+    res = _run(args)
+    assert res.exit_code == 0, res.output
+    summary = json.loads(out.read_text())
+    assert set(summary["results"]) == {"map6+cc", "heuristic+cc"}
+    assert summary["models"]["rank"] == "pessimistic"
+    # Resuming under the other order is refused: the records were planned with this one.
+    changed = _run([a if a != "pessimistic" else "posterior" for a in args])
+    assert changed.exit_code == 1 and "rank" in changed.output
