@@ -76,14 +76,11 @@ class MapPlanner(_PosteriorPlanner):
                  num_candidates: int = 1800, top_k: int = 20, num_steps: int = MAP_STEPS,
                  proposal: str = "grid", patience: int | None = MAP_PATIENCE,
                  lr: float | dict = MAP_LR, trace_free: bool = True,
-                 rank: str = "posterior", device: str | torch.device | None = None,
-                 name: str | None = None) -> None:
+                 device: str | torch.device | None = None, name: str | None = None) -> None:
         super().__init__(occupancy, ratios, model, device)
-        if rank not in ("posterior", "pessimistic"):
-            raise ValueError(f"rank must be 'posterior' or 'pessimistic', got {rank!r}")
         self.num_candidates, self.top_k, self.num_steps = num_candidates, top_k, num_steps
         self.settings = {"proposal": proposal, "patience": patience, "lr": lr,
-                         "trace_free": trace_free, "rank": rank}
+                         "trace_free": trace_free}
         self.name = name or f"MAP ({model})"
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:

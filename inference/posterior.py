@@ -222,28 +222,6 @@ class GraspPosterior:
                 lp = lp + fn(h, self.S)
         return lp
 
-    def lower_log_density(self, values: dict[str, torch.Tensor]) -> torch.Tensor:
-        """:meth:`log_density` with each round's ensemble replaced by its least optimistic
-        member: ``log p(x) + log p(q) + Σ_k min_i log r̂_{k,i}(to_grasp(x, q))``, ``(N,)``.
-
-        Eq. 11's ensemble averages the members' ratios, so it is at least its most optimistic
-        member's ratio divided by the ensemble size; a grasp refined to maximise it can sit
-        where one member is wrong. Under this density a grasp ranks high only when every
-        member of every round rates it high.
-        """
-        dx, dq = self._site_dists()
-        x, q = values["x"], values["q"]
-        lp = dx.log_prob(x) + dq.log_prob(q)
-        if self._bound:
-            h = self.module.to_grasp(x, q)
-            flat = h.reshape(-1, h.shape[-1])
-            with torch.no_grad():
-                for bound in self._bound:
-                    logs = bound.member_log_ratios(flat, 1, validate=False)
-                    for part in logs.split(bound.sizes, 0):
-                        lp = lp + part.min(0).values.reshape(lp.shape)
-        return lp
-
     def grid_proposal(self) -> GridProposal:
         """The scene's :class:`~models.priors.GridProposal` (built once, then reused).
 
@@ -380,7 +358,7 @@ class GraspPosterior:
     def map(self, *, num_candidates: int = 1800, top_k: int = 20, num_steps: int = MAP_STEPS,
             seed: int | None = None, return_all: bool = False, proposal: str = "grid",
             patience: int | None = MAP_PATIENCE, lr: float | dict = MAP_LR,
-            trace_free: bool = True, rank: str = "posterior") -> dict:
+            trace_free: bool = True) -> dict:
         """MAP grasp (eqs. 12-16) from ``num_candidates`` candidates ranked by the density.
 
         Args:
@@ -397,25 +375,19 @@ class GraspPosterior:
             lr: the steps' learning rate, one float or ``{"x": ..., "q": ...}``.
             trace_free: the steps evaluate :meth:`log_density` (checked against the model's
                 trace first) instead of tracing the model at every step.
-            rank: the order of the refined candidates: ``"posterior"``, by the density they
-                were refined on, or ``"pessimistic"``, by :meth:`lower_log_density` (each
-                round's least optimistic member); ``"grasp"`` is the first of that order.
 
         ``map(proposal="prior", num_steps=100, patience=None, lr=0.01, trace_free=False)``
         is the paper's procedure (Sec. IV: the 20 best of 1800 prior draws, 100 steps).
 
         Returns ``{"grasp": (7,), "x", "q", "log_prob", "steps"}`` (steps: the steps taken)
         and with ``return_all`` the refined candidates (best first) as ``"grasps": (top_k, 7)``,
-        ``"log_probs": (top_k,)`` (the posterior's, in the order of ``rank``) and
-        ``"rank_scores": (top_k,)`` (what they were ordered by).
+        ``"log_probs": (top_k,)``.
         """
         from inference.map import map_estimate
 
         num_candidates = _check_count("num_candidates", num_candidates)
         top_k = _check_count("top_k", top_k)
         num_steps = _check_count("num_steps", num_steps, 0)
-        if rank not in ("posterior", "pessimistic"):
-            raise ValueError(f"rank must be 'posterior' or 'pessimistic', got {rank!r}")
         if proposal == "grid":
             cands = self.sample_proposal(num_candidates, seed=seed)
             cands = {"x": cands["x"], "q": cands["q"]}
@@ -430,22 +402,13 @@ class GraspPosterior:
                                max_plate_nesting=0,
                                patience=patience, lr=lr,
                                log_density=self.log_density if trace_free else None)
-        ref = {k: res["refined"][k].detach() for k in ("x", "q", "log_prob")}
-        if rank == "pessimistic":
-            with self._device_scope():
-                scores = self.lower_log_density({"x": ref["x"], "q": ref["q"]})
-            order = torch.argsort(scores, descending=True, stable=True)
-            ref = {k: v[order] for k, v in ref.items()}
-            scores = scores[order]
-        else:
-            scores = ref["log_prob"]
-        out = {"x": ref["x"][0], "q": ref["q"][0], "log_prob": ref["log_prob"][0],
-               "steps": res["steps"]}
+        out = {"x": res["x"].detach(), "q": res["q"].detach(),
+               "log_prob": res["log_prob"].detach(), "steps": res["steps"]}
         out["grasp"] = sites_to_grasps(out["x"], out["q"])
         if return_all:
-            out["grasps"] = sites_to_grasps(ref["x"], ref["q"])
-            out["log_probs"] = ref["log_prob"]
-            out["rank_scores"] = scores
+            ref = res["refined"]
+            out["grasps"] = sites_to_grasps(ref["x"].detach(), ref["q"].detach())
+            out["log_probs"] = ref["log_prob"].detach()
         return out
 
 

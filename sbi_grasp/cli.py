@@ -366,7 +366,7 @@ _PLANNERS = ("map6", "map6-ref", "map6-topdown", "map4", "sample6", "best-unifor
 
 def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path | None, *,
                        model_dir_topdown: Path | None = None, oracle_candidates: int = 50,
-                       oracle_from: str | None = None, rank: str = "posterior"):
+                       oracle_from: str | None = None):
     from inference.models_store import load_trained
     from inference.planner import (
         BestOfProposalPlanner,
@@ -383,18 +383,17 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
         first = None
         if oracle_from is not None:
             first = _make_base_planner(oracle_from, model_dir, model_dir_4dof,
-                                       model_dir_topdown=model_dir_topdown, rank=rank)
+                                       model_dir_topdown=model_dir_topdown)
         return OraclePlanner(oracle_candidates, planner=first)
     if name == "map4":
         t = load_trained(model_dir_4dof, model="topdown_4dof")
-        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank, name="MAP 4-DoF")
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 4-DoF")
     if name == "map6-topdown":
         t = load_trained(model_dir_topdown, model="packed_6dof_topdown")
-        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank,
-                          name="MAP 6-DoF (approach prior)")
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF (approach prior)")
     t = load_trained(model_dir, model="packed_6dof")
     if name == "map6":
-        return MapPlanner(t.occupancy, t.ratios, t.model, rank=rank, name="MAP 6-DoF")
+        return MapPlanner(t.occupancy, t.ratios, t.model, name="MAP 6-DoF")
     if name == "map6-ref":  # the paper's settings: exact p_0 candidates, 100 steps
         return MapPlanner(t.occupancy, t.ratios, t.model, proposal="prior", num_steps=100,
                           patience=None, lr=0.01, trace_free=False,
@@ -449,9 +448,8 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None, rank="posterior") -> None:
+                 oracle_from=None, backoff=None) -> None:
         self.model_dir = model_dir
-        self.rank = rank
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
@@ -462,7 +460,7 @@ class _VariantPlanners:
         planner = _make_base_planner(variant.planner, self.model_dir, self.model_dir_4dof,
                                      model_dir_topdown=self.model_dir_topdown,
                                      oracle_candidates=self.oracle_candidates,
-                                     oracle_from=self.oracle_from, rank=self.rank)
+                                     oracle_from=self.oracle_from)
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
@@ -569,12 +567,6 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
                    "along its approach axis to a predicted-free pose (0: reorder only)")
-@click.option("--rank", type=click.Choice(["posterior", "pessimistic"]), default="posterior",
-              show_default=True,
-              help="order of the refined candidates of map6, map6-topdown and map4: by the "
-                   "posterior density they were refined on, or 'pessimistic', by the density "
-                   "with each round's least optimistic ensemble member (map6-ref keeps the "
-                   "paper's posterior order)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -589,8 +581,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, backoff, rank, workers, out,
-             per_object) -> None:
+             collision_check, checked_only, backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -620,14 +611,14 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
 
     stamp = {"model_dir": path(model_dir), "model_dir_topdown": path(model_dir_topdown),
              "model_dir_4dof": path(model_dir_4dof), "oracle_candidates": oracle_candidates,
-             "hand": str(panda_hand().urdf), "rank": rank}
+             "hand": str(panda_hand().urdf)}
     if oracle_from is not None:
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, rank)
+                               oracle_from, backoff)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -82,19 +82,13 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
 
 
-def test_checked_only_runs_the_checked_rows_and_the_rank_is_stamped(tmp_path):
+def test_checked_only_runs_the_checked_rows_alone(tmp_path):
     res = _run(["--planner", "heuristic", "--checked-only"])
     assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
-    res = _run(["--planner", "map6", "--rank", "greedy"])
-    assert res.exit_code == 2 and "Invalid value for '--rank'" in res.output
     out = tmp_path / "eval.json"
-    args = ["--planner", "map6", "--planner", "heuristic", "--collision-check", "--checked-only",
-            "--rank", "pessimistic", "--rounds", "1", "--n-objects", "1", "--out", str(out)]
-    res = _run(args)
+    res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
+                "--checked-only", "--rounds", "1", "--n-objects", "1", "--out", str(out)])
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
     assert set(summary["results"]) == {"map6+cc", "heuristic+cc"}
-    assert summary["models"]["rank"] == "pessimistic"
-    # Resuming under the other order is refused: the records were planned with this one.
-    changed = _run([a if a != "pessimistic" else "posterior" for a in args])
-    assert changed.exit_code == 1 and "rank" in changed.output
+    assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc"
