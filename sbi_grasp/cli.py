@@ -448,8 +448,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None) -> None:
+                 oracle_from=None, backoff=None, margin=0.0) -> None:
         self.model_dir = model_dir
+        self.margin = margin
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
@@ -464,8 +465,10 @@ class _VariantPlanners:
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
+            occupancy = getattr(planner, "occupancy_probability", None)
             planner = CollisionCheckedPlanner(
-                planner, backoff=BACKOFF if self.backoff is None else self.backoff)
+                planner, backoff=BACKOFF if self.backoff is None else self.backoff,
+                margin=self.margin if occupancy is not None else 0.0)
         if variant.reachability:
             planner = _ReachPerRound(planner)
         return planner
@@ -567,6 +570,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
                    "along its approach axis to a predicted-free pose (0: reorder only)")
+@click.option("--margin", type=click.FloatRange(min=0.0, max=0.05), default=0.0,
+              show_default=True,
+              help="with --collision-check: candidates also clear of the completed shapes "
+                   "with the hand's boxes grown by this much (m) go first (planners with an "
+                   "occupancy network; 0: no second test)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -581,7 +589,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, backoff, workers, out, per_object) -> None:
+             collision_check, checked_only, backoff, margin, workers, out,
+             per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -616,9 +625,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
+        if margin > 0:  # absent at 0: runs recorded before the option resume as they were
+            stamp["margin"] = margin
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff)
+                               oracle_from, backoff, margin)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -313,3 +313,44 @@ def test_trained_planners_offer_their_occupancy_to_the_check(block_scene):
         CollisionCheckedPlanner(_Fixed(np.zeros((1, 7))), occupancy=True)
     with pytest.raises(ValueError, match="returned"):
         occupancy_collisions(lambda c, q: np.zeros(3), cloud, _top_down(0.15, 0.15, 0.2)[None])
+
+
+def test_a_margin_puts_candidates_clear_of_grown_boxes_first(block_scene):
+    """A phantom pillar 2 mm beside the first candidate's hand: the tight test passes it, boxes
+    grown by 5 mm touch the pillar, so the second candidate (nothing near) goes first."""
+    from sbi_grasp.geometry import quat_to_matrix
+
+    _, _, cloud = block_scene
+    a = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.06)
+    b = _top_down(0.22, 0.25, TABLE_HEIGHT + 0.06)  # 3 cm farther from the pillar
+    B = hand_boxes()
+    corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3)
+    local = np.where(corners[None].astype(bool), B[:, None, 1], B[:, None, 0]).reshape(-1, 3)
+    world = local @ quat_to_matrix(a[None, 3:])[0].T + a[:3]
+    face, (y0, y1) = world[:, 0].max(), (world[:, 1].min(), world[:, 1].max())
+
+    def pillar(_, queries):
+        q = np.asarray(queries)
+        return ((q[:, 0] > face + 0.002) & (q[:, 0] < face + 0.03)
+                & (q[:, 1] > y0 - 0.01) & (q[:, 1] < y1 + 0.01)).astype(float)
+
+    ranked = np.stack([a, b])
+    tight = CollisionCheckedPlanner(_Fixed(ranked), occupancy=pillar)
+    np.testing.assert_array_equal(tight.plan(cloud, None), ranked)  # both pass the tight test
+    assert "clear" not in tight.last
+    grown = CollisionCheckedPlanner(_Fixed(ranked), occupancy=pillar, margin=0.005)
+    np.testing.assert_array_equal(grown.plan(cloud, None), ranked[[1, 0]])
+    assert grown.last["clear"].tolist() == [False, True] and grown.last["chosen_clear"] is True
+    assert grown.last["chosen"] == "free" and grown.last["free"] == 2
+    # A margin short of the pillar changes nothing.
+    near = CollisionCheckedPlanner(_Fixed(ranked), occupancy=pillar, margin=0.001)
+    np.testing.assert_array_equal(near.plan(cloud, None), ranked)
+    # Flagged candidates stay last, whatever the margin says.
+    table = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.01)
+    three = CollisionCheckedPlanner(_Fixed(np.stack([table, a, b])), occupancy=pillar,
+                                    margin=0.005, backoff=0.0)
+    np.testing.assert_array_equal(three.plan(cloud, None), np.stack([b, a, table]))
+    with pytest.raises(ValueError, match="margin needs an occupancy query"):
+        CollisionCheckedPlanner(_Fixed(ranked), occupancy=False, margin=0.005)
+    with pytest.raises(ValueError, match="margin must be"):
+        CollisionCheckedPlanner(_Fixed(ranked), occupancy=pillar, margin=-0.001)

@@ -82,13 +82,20 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
 
 
-def test_checked_only_runs_the_checked_rows_alone(tmp_path):
+def test_checked_only_runs_the_checked_rows_alone_and_the_margin_is_stamped(tmp_path):
     res = _run(["--planner", "heuristic", "--checked-only"])
     assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
     out = tmp_path / "eval.json"
     res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
-                "--checked-only", "--rounds", "1", "--n-objects", "1", "--out", str(out)])
+                "--checked-only", "--margin", "0.003", "--rounds", "1", "--n-objects", "1",
+                "--out", str(out)])
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
     assert set(summary["results"]) == {"map6+cc", "heuristic+cc"}
     assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc"
+    # The margin is stamped, and used by the planner with an occupancy network only.
+    assert summary["models"]["margin"] == 0.003
+    attempts = {k: [a["info"] for r in v["seeds"][0]["rounds"] for a in r["attempts"]]
+                for k, v in summary["results"].items()}
+    assert attempts["map6+cc"] and all("chosen_clear" in i for i in attempts["map6+cc"])
+    assert not any("chosen_clear" in i for i in attempts["heuristic+cc"])
