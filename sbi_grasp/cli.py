@@ -469,15 +469,20 @@ class _VariantPlanners:
             planner = CollisionCheckedPlanner(
                 planner, backoff=BACKOFF if self.backoff is None else self.backoff,
                 margin=self.margin if occupancy is not None else 0.0)
+        if variant.twin:
+            from sbi_grasp.twin import TwinCheckedPlanner
+
+            planner = TwinCheckedPlanner(planner)
         if variant.reachability:
             planner = _ReachPerRound(planner)
         return planner
 
 
 def _evaluation_variants(planners, collision_check: bool, require_reachability: bool,
-                         checked_only: bool = False) -> list:
-    """The table's rows: every planner, and its checked / reachable variants (not the oracle,
-    which tries its grasps in the simulator); ``checked_only`` drops the unchecked rows."""
+                         checked_only: bool = False, twin: bool = False) -> list:
+    """The table's rows: every planner, and its checked / twin-checked / reachable variants (not
+    the oracle, which tries its grasps in the simulator); ``checked_only`` keeps each planner's
+    most checked row only. The twin needs an occupancy network: not the heuristic's rows."""
     from sbi_grasp.evaluation import Variant
 
     variants = []
@@ -485,12 +490,16 @@ def _evaluation_variants(planners, collision_check: bool, require_reachability: 
         if name == "oracle":
             variants.append(Variant("oracle", name))
             continue
+        twinned = twin and name != "heuristic"
         for checked in ([True] if checked_only else [False, True] if collision_check
                         else [False]):
             key = f"{name}+cc" if checked else name
-            variants.append(Variant(key, name, checked, False))
-            if require_reachability:
-                variants.append(Variant(f"{key}+reach", name, checked, True))
+            rows = [(key, False)] if not (checked and twinned) else (
+                [(f"{key}+twin", True)] if checked_only else [(key, False), (f"{key}+twin", True)])
+            for k, with_twin in rows:
+                variants.append(Variant(k, name, checked, False, with_twin))
+                if require_reachability:
+                    variants.append(Variant(f"{k}+reach", name, checked, True, with_twin))
     return variants
 
 
@@ -570,6 +579,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
                    "along its approach axis to a predicted-free pose (0: reorder only)")
+@click.option("--twin-check", is_flag=True,
+              help="with --collision-check: also run every checked planner that has an "
+                   "occupancy network with its candidates tried first in a physics twin of "
+                   "the view (convex hulls of the completed shapes); those that lift something "
+                   "there go first")
 @click.option("--margin", type=click.FloatRange(min=0.0, max=0.05), default=0.0,
               show_default=True,
               help="with --collision-check: candidates also clear of the completed shapes "
@@ -589,7 +603,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, backoff, margin, workers, out,
+             collision_check, checked_only, twin_check, backoff, margin, workers, out,
              per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
@@ -612,8 +626,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if checked_only and not collision_check:
         raise click.UsageError("--checked-only is an option of --collision-check, which is not "
                                "given")
+    if twin_check and not collision_check:
+        raise click.UsageError("--twin-check is an option of --collision-check, which is not "
+                               "given")
     variants = _evaluation_variants(planners, collision_check, require_reachability,
-                                    checked_only)
+                                    checked_only, twin_check)
 
     def path(p):
         return None if p is None else str(Path(p).resolve())
@@ -627,6 +644,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
         if margin > 0:  # absent at 0: runs recorded before the option resume as they were
             stamp["margin"] = margin
+    if twin_check:
+        from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
+
+        stamp["twin"] = {"voxel": TWIN_VOXEL, "density": TWIN_DENSITY}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, margin)

@@ -43,12 +43,14 @@ PlannerFactory = Callable[["Variant"], Any]
 
 @dataclass(frozen=True)
 class Variant:
-    """One row of the table: a planner, optionally behind the cloud check and the arm."""
+    """One row of the table: a planner, optionally behind the cloud check, the twin and the
+    arm."""
 
     key: str
     planner: str
     collision_check: bool = False
     reachability: bool = False
+    twin: bool = False
 
 
 def _round_dict(record: RoundRecord, variant: Variant, planner_name: str, seed: int,
