@@ -6,15 +6,18 @@ view it plans with the learned 6-DoF planner behind the collision check (the MAP
 round and attempt), executes every one of the check's ranked candidates from that same state
 (the run's dynamics, the strict contact rule), then executes the recorded grasp and goes on. It
 also counts, for each candidate and each ``--margins`` value, the swept points of the hand's
-boxes grown by that margin that the occupancy network completes as occupied, which is the
-second test of ``CollisionCheckedPlanner(margin=...)``.
+boxes grown by that margin that the occupancy network completes as occupied: a second
+occupancy test that puts the candidates clear of it first (commit 44dd636 had it as
+``evaluate --margin``; whole runs showed no gain, BENCHMARKS.md).
 
 Outcomes are per candidate: any rule that reorders the same candidates can be scored on the
 same states, paired by view. The report gives the first choice's success rate under each margin
-(``evaluate --margin``'s order: clear of the grown boxes first) against margin 0, with a
-bootstrap over views. It is a screen, not the benchmark: the states stay those of the recorded
-run and only the first choice counts, and a rule picked from many on the same views needs a
-whole ``evaluate`` run to confirm it.
+(clear of the grown boxes first) against margin 0, with a bootstrap over views, on the even and
+the odd rounds apart. It is a screen, not the benchmark: the states stay those of the recorded
+run and only the first choice counts. A rule picked as the best of many on some views leads by
+the largest of many noisy differences there: pick on the even rounds, read it on the odd ones,
+and let a whole ``evaluate`` run decide (two rules that led such screens by 5 and 9 points
+moved nothing in whole runs, BENCHMARKS.md).
 
     python benchmarks/bench_candidates.py runs/eval15/heldout_pile.json --variant map6+cc \\
         --rounds 0:50 --out runs/cands/heldout_pile_a.npz
@@ -159,7 +162,6 @@ def _first_choice(hits, moved, counts, min_points):
 
 def report(paths, min_points: int, resamples: int = 2000) -> None:
     from sbi_grasp.collision import OCCUPANCY_POINTS
-    from sbi_grasp.sim.gripper import REASONS
 
     min_points = OCCUPANCY_POINTS if min_points is None else min_points
     views, margins = [], None
@@ -169,13 +171,23 @@ def report(paths, min_points: int, resamples: int = 2000) -> None:
         margins = meta["margins"] if margins is None else margins
         if meta["margins"] != margins:
             raise SystemExit(f"{p} counts other margins ({meta['margins']}) than {margins}")
-        for d in _load(Path(p)).values():
-            views += [{k: d[k][i] for k in d} for i in range(len(d["success"]))]
+        for r, d in _load(Path(p)).items():
+            views += [{**{k: d[k][i] for k in d}, "round": r} for i in range(len(d["success"]))]
     if not views:
         raise SystemExit("no finished views in " + ", ".join(map(str, paths)))
     print(f"{len(views)} views from {len(paths)} file(s); every candidate works in "
           f"{np.mean([v['success'].mean() for v in views]):.1%} of tries, some candidate in "
           f"{np.mean([v['success'].any() for v in views]):.1%} of views")
+    for half, keep in (("even", 0), ("odd", 1)):
+        part = [v for v in views if v["round"] % 2 == keep]
+        if part:
+            print(f"{half} rounds, {len(part)} views:")
+            _report_margins(part, margins, min_points, resamples)
+
+
+def _report_margins(views, margins, min_points, resamples):
+    from sbi_grasp.sim.gripper import REASONS
+
     rng = np.random.default_rng(0)
     idx = rng.integers(0, len(views), (resamples, len(views)))
     base = None
@@ -191,7 +203,7 @@ def report(paths, min_points: int, resamples: int = 2000) -> None:
         changed = sum(a != b for a, b in zip(picks, base_picks, strict=True))
         fails = ", ".join(f"{REASONS[k]} {n}" for k, n in enumerate(reasons)
                           if n and REASONS[k] != "success")
-        print(f"margin {1000 * m:4.1f} mm: first choice succeeds {100 * ok.mean():5.1f} %, "
+        print(f"  margin {1000 * m:4.1f} mm: first choice succeeds {100 * ok.mean():5.1f} %, "
               f"{100 * d.mean():+5.1f} [{lo:+.1f}, {hi:+.1f}] against 0 mm, {changed} views "
               f"changed; failures: {fails}")
 

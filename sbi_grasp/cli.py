@@ -448,9 +448,8 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None, margin=0.0) -> None:
+                 oracle_from=None, backoff=None) -> None:
         self.model_dir = model_dir
-        self.margin = margin
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
@@ -465,10 +464,8 @@ class _VariantPlanners:
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
-            occupancy = getattr(planner, "occupancy_probability", None)
             planner = CollisionCheckedPlanner(
-                planner, backoff=BACKOFF if self.backoff is None else self.backoff,
-                margin=self.margin if occupancy is not None else 0.0)
+                planner, backoff=BACKOFF if self.backoff is None else self.backoff)
         if variant.twin:
             from sbi_grasp.twin import TwinCheckedPlanner
 
@@ -584,11 +581,6 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "occupancy network with its candidates tried first in a physics twin of "
                    "the view (convex hulls of the completed shapes); those that lift something "
                    "there go first")
-@click.option("--margin", type=click.FloatRange(min=0.0, max=0.05), default=0.0,
-              show_default=True,
-              help="with --collision-check: candidates also clear of the completed shapes "
-                   "with the hand's boxes grown by this much (m) go first (planners with an "
-                   "occupancy network; 0: no second test)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -603,7 +595,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, twin_check, backoff, margin, workers, out,
+             collision_check, checked_only, twin_check, backoff, workers, out,
              per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
@@ -642,15 +634,13 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
-        if margin > 0:  # absent at 0: runs recorded before the option resume as they were
-            stamp["margin"] = margin
     if twin_check:
         from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
 
         stamp["twin"] = {"voxel": TWIN_VOXEL, "density": TWIN_DENSITY}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, margin)
+                               oracle_from, backoff)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -231,10 +231,6 @@ class CollisionCheckedPlanner:
             ``min_points``, ``inset`` and ``spacing`` of :func:`occupancy_collisions`.
         backoff, backoff_step: the longest move of a flagged candidate back along its
             approach axis and its step (module notes); ``backoff=0`` only reorders.
-        margin: with an occupancy query, the candidates that pass are tested once more
-            against the completed shapes with the hand's boxes grown by ``margin`` on every
-            side; those clear of that too go first (free, then backed off), then the others
-            (``0``: no second test).
 
     Attributes:
         last: of the last plan, ``collides`` (bool per candidate, in the planner's order, as
@@ -243,9 +239,7 @@ class CollisionCheckedPlanner:
             freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
             as planned), ``backed_off`` (flagged ones a back-off freed), ``chosen``, what the
             first returned candidate is (``"free"``, ``"backed_off"`` or ``"flagged"``), and
-            ``chosen_backoff``, how far it was moved (``None`` when flagged); with a
-            ``margin``, ``clear`` (bool per candidate: it passed and is clear of the grown
-            boxes too) and ``chosen_clear``.
+            ``chosen_backoff``, how far it was moved (``None`` when flagged).
     """
 
     def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
@@ -253,13 +247,11 @@ class CollisionCheckedPlanner:
                  occupancy_threshold: float = OCCUPANCY_THRESHOLD,
                  occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
                  spacing: float = 0.01, backoff: float = BACKOFF,
-                 backoff_step: float = BACKOFF_STEP, margin: float = 0.0) -> None:
+                 backoff_step: float = BACKOFF_STEP) -> None:
         if not (np.isfinite(backoff) and backoff >= 0):
             raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
         if not (np.isfinite(backoff_step) and backoff_step > 0):
             raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
-        if not (np.isfinite(margin) and 0 <= margin <= 0.05):
-            raise ValueError(f"margin must be a distance in [0, 0.05] m, got {margin}")
         self.planner = planner
         self.boxes = hand_boxes(urdf)
         self.min_points = min_points
@@ -279,11 +271,6 @@ class CollisionCheckedPlanner:
         self.occupancy_inset = occupancy_inset
         self.spacing = spacing
         self.backoff, self.backoff_step = float(backoff), float(backoff_step)
-        self.margin = float(margin)
-        if self.margin > 0 and self.occupancy is None:
-            raise ValueError("margin needs an occupancy query: it grows the boxes of the "
-                             "occupancy test")
-        self.grown = self.boxes + np.array([-self.margin, self.margin])[None, :, None]
         check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
         self.last: dict = {}
@@ -305,29 +292,13 @@ class CollisionCheckedPlanner:
         repaired = hits & np.isfinite(moved)
         rep = np.flatnonzero(repaired)
         rep = rep[np.argsort(moved[rep], kind="stable")]  # the shortest move first
-        free = np.flatnonzero(~hits)
-        clear = None
-        if self.margin > 0:
-            passed = np.concatenate([free, rep])
-            clear = np.zeros(len(grasps), dtype=bool)
-            if len(passed):
-                clear[passed] = ~occupancy_collisions(
-                    self.occupancy, points, out[passed], self.grown, spacing=self.spacing,
-                    inset=self.occupancy_inset, threshold=self.occupancy_threshold,
-                    min_points=self.occupancy_points)
-            free = np.concatenate([free[clear[free]], rep[clear[rep]], free[~clear[free]]])
-            rep = rep[~clear[rep]]
-        order = np.concatenate([free, rep, np.flatnonzero(hits & ~repaired)])
-        first = order[0]
+        order = np.concatenate([np.flatnonzero(~hits), rep, np.flatnonzero(hits & ~repaired)])
+        chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
                      "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
-                     "backed_off": int(repaired.sum()),
-                     "chosen": ("free" if not hits[first] else "backed_off" if repaired[first]
-                                else "flagged"),
-                     "chosen_backoff": (float(moved[first]) if np.isfinite(moved[first])
+                     "backed_off": int(repaired.sum()), "chosen": chosen,
+                     "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
                                         else None)}
-        if clear is not None:
-            self.last["clear"], self.last["chosen_clear"] = clear, bool(clear[first])
         return out[order]
 
     def _flags(self, points: np.ndarray,

@@ -82,20 +82,23 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
 
 
-def test_checked_only_runs_the_checked_rows_alone_and_the_margin_is_stamped(tmp_path):
+def test_checked_only_and_the_twin_rows(tmp_path):
     res = _run(["--planner", "heuristic", "--checked-only"])
     assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
+    res = _run(["--planner", "map6", "--twin-check"])
+    assert res.exit_code == 2 and "--twin-check is an option of --collision-check" in res.output
     out = tmp_path / "eval.json"
     res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
-                "--checked-only", "--margin", "0.003", "--rounds", "1", "--n-objects", "1",
+                "--checked-only", "--twin-check", "--rounds", "1", "--n-objects", "1",
                 "--out", str(out)])
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
-    assert set(summary["results"]) == {"map6+cc", "heuristic+cc"}
-    assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc"
-    # The margin is stamped, and used by the planner with an occupancy network only.
-    assert summary["models"]["margin"] == 0.003
-    attempts = {k: [a["info"] for r in v["seeds"][0]["rounds"] for a in r["attempts"]]
-                for k, v in summary["results"].items()}
-    assert attempts["map6+cc"] and all("chosen_clear" in i for i in attempts["map6+cc"])
-    assert not any("chosen_clear" in i for i in attempts["heuristic+cc"])
+    # Each planner's most checked row only; the heuristic has no completed shapes for a twin.
+    assert set(summary["results"]) == {"map6+cc+twin", "heuristic+cc"}
+    assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc+twin"
+    assert summary["models"]["twin"] == {"voxel": 0.0075, "density": 500.0}
+    info = [a["info"] for r in summary["results"]["map6+cc+twin"]["seeds"][0]["rounds"]
+            for a in r["attempts"]]
+    assert info and all(isinstance(i["chosen_twin"], bool) and i["twin_bodies"] >= 1
+                        for i in info)
+    assert all("chosen" not in i for i in info)  # the check's own first choice is not it
