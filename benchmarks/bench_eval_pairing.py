@@ -10,7 +10,9 @@ every variant's rounds, attempts, median planning time per attempt and outcomes.
     python benchmarks/bench_eval_pairing.py runs/eval/vgn.json --against runs/eval/prior.json
 
 ``--against`` compares every variant with itself in a second run of the same seeds and rounds
-(e.g. other dynamics): the scenes and views are the same, so the rounds pair across the runs.
+(e.g. other dynamics): the scenes and views are the same, so the rounds pair across the runs;
+``--pair A=B`` also pairs row A of this run with row B of the second (a row of a new planner
+against the old one).
 """
 
 from __future__ import annotations
@@ -45,6 +47,9 @@ def main() -> None:
                         help="the row to pair against (default: the run's first)")
     parser.add_argument("--against", default=None,
                         help="a second summary of the same seeds and rounds to pair with")
+    parser.add_argument("--pair", action="append", default=[], metavar="MINE=THEIRS",
+                        help="with --against: also pair row MINE with row THEIRS of the second "
+                             "summary (e.g. map6+cc+twin=map6+cc); repeatable")
     args = parser.parse_args()
     summary = json.loads(open(args.summary).read())
     results = summary["results"]
@@ -59,18 +64,24 @@ def main() -> None:
         other = json.loads(open(args.against).read())["results"]
         print(f"{'variant':<16} {'rate':<4} {'this − against':>15} {'paired 95 %':>17} "
               f"{'rounds':>6}")
-        for key in results:
-            if key not in other:
-                continue
+        pairs = [(k, k) for k in results if k in other]
+        for spec in args.pair:
+            mine_key, _, their_key = spec.partition("=")
+            if mine_key not in results or their_key not in other:
+                raise SystemExit(f"--pair {spec}: need row {mine_key!r} in {args.summary} and "
+                                 f"{their_key!r} in {args.against}")
+            pairs.append((mine_key, their_key))
+        for key, their_key in pairs:
             mine = rounds(key)
-            theirs = {(s["seed"], r["round"]): r for s in other[key]["seeds"]
+            theirs = {(s["seed"], r["round"]): r for s in other[their_key]["seeds"]
                       for r in s["rounds"]}
             common = sorted(set(mine) & set(theirs))
             a, b, ra, pa = _counts([mine[k] for k in common])
             c, d, rc, pc = _counts([theirs[k] for k in common])
             for name, (x, y, u, v) in (("GSR", (a, b, c, d)), ("DR", (ra, pa, rc, pc))):
                 p = paired_ratio_difference(x, y, u, v).scaled(100)
-                print(f"{key:<16} {name:<4} {p.estimate:+15.1f} [{p.low:+6.1f}, {p.high:+6.1f}] "
+                label = key if key == their_key else f"{key} − {their_key}"
+                print(f"{label:<16} {name:<4} {p.estimate:+15.1f} [{p.low:+6.1f}, {p.high:+6.1f}] "
                       f"{len(common):>6}")
         print()
 
