@@ -448,8 +448,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None) -> None:
+                 oracle_from=None, backoff=None, twin_density=None) -> None:
         self.model_dir = model_dir
+        self.twin_density = twin_density
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
         self.model_dir_topdown = model_dir_topdown
@@ -467,9 +468,9 @@ class _VariantPlanners:
             planner = CollisionCheckedPlanner(
                 planner, backoff=BACKOFF if self.backoff is None else self.backoff)
         if variant.twin:
-            from sbi_grasp.twin import TwinCheckedPlanner
+            from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
-            planner = TwinCheckedPlanner(planner)
+            planner = TwinCheckedPlanner(planner, density=self.twin_density or TWIN_DENSITY)
         if variant.reachability:
             planner = _ReachPerRound(planner)
         return planner
@@ -581,6 +582,9 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "occupancy network with its candidates tried first in a physics twin of "
                    "the view (convex hulls of the completed shapes); those that lift something "
                    "there go first")
+@click.option("--twin-density", type=click.FloatRange(min=50.0, max=5000.0), default=500.0,
+              show_default=True,
+              help="with --twin-check: density (kg/m³) that gives the twin's shapes their mass")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -595,7 +599,7 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, twin_check, backoff, workers, out,
+             collision_check, checked_only, twin_check, twin_density, backoff, workers, out,
              per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
@@ -635,12 +639,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
     if twin_check:
-        from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
+        from sbi_grasp.twin import TWIN_VOXEL
 
-        stamp["twin"] = {"voxel": TWIN_VOXEL, "density": TWIN_DENSITY}
+        stamp["twin"] = {"voxel": TWIN_VOXEL, "density": twin_density}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff)
+                               oracle_from, backoff, twin_density)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -89,14 +89,14 @@ def test_checked_only_and_the_twin_rows(tmp_path):
     assert res.exit_code == 2 and "--twin-check is an option of --collision-check" in res.output
     out = tmp_path / "eval.json"
     res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
-                "--checked-only", "--twin-check", "--rounds", "1", "--n-objects", "1",
-                "--out", str(out)])
+                "--checked-only", "--twin-check", "--twin-density", "800", "--rounds", "1",
+                "--n-objects", "1", "--out", str(out)])
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
     # Each planner's most checked row only; the heuristic has no completed shapes for a twin.
     assert set(summary["results"]) == {"map6+cc+twin", "heuristic+cc"}
     assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc+twin"
-    assert summary["models"]["twin"] == {"voxel": 0.0075, "density": 500.0}
+    assert summary["models"]["twin"] == {"voxel": 0.0075, "density": 800.0}
     info = [a["info"] for r in summary["results"]["map6+cc+twin"]["seeds"][0]["rounds"]
             for a in r["attempts"]]
     assert info and all(isinstance(i["chosen_twin"], bool) and i["twin_bodies"] >= 1
