@@ -571,8 +571,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "cloud, the completed shapes and the table (predicted-free first, flagged "
                    "ones backed off along their approach), and report both")
 @click.option("--checked-only", is_flag=True,
-              help="with --collision-check: run only the checked rows (half the time when "
-                   "the unchecked ones are already known)")
+              help="with --collision-check: run only each planner's most checked row (with "
+                   "--twin-check its twin row; half the time when the others are already known)")
 @click.option("--backoff", type=click.FloatRange(min=0.0, max=0.1), default=0.03,
               show_default=True,
               help="with --collision-check: how far (m) a flagged candidate may be moved back "
@@ -625,6 +625,8 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if twin_check and not collision_check:
         raise click.UsageError("--twin-check is an option of --collision-check, which is not "
                                "given")
+    if twin_density != 500.0 and not twin_check:
+        raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
     variants = _evaluation_variants(planners, collision_check, require_reachability,
                                     checked_only, twin_check)
 

@@ -87,6 +87,8 @@ def test_checked_only_and_the_twin_rows(tmp_path):
     assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
     res = _run(["--planner", "map6", "--twin-check"])
     assert res.exit_code == 2 and "--twin-check is an option of --collision-check" in res.output
+    res = _run(["--planner", "map6", "--collision-check", "--twin-density", "900"])
+    assert res.exit_code == 2 and "--twin-density is an option of --twin-check" in res.output
     out = tmp_path / "eval.json"
     res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
                 "--checked-only", "--twin-check", "--twin-density", "800", "--rounds", "1",
