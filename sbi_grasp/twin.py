@@ -8,8 +8,10 @@ into a scene the simulator can grasp in:
   above the table, and the cells at ``threshold`` or more are split into 6-connected components
   (one per object, or one per heap of touching objects);
 * each component of at least ``min_voxels`` cells, with the cloud points that fall in its cells,
-  becomes one rigid body: their convex hull, of mass ``density`` × hull volume and the
-  benchmark's object friction; a table box lies under them.
+  becomes one rigid body: the convex hull of its cells' corners (the whole cells, so that the
+  twin covers what the network completes rather than the cells' centres, up to half a cell
+  short of it; lifted 1 mm above the table) and of those points, of mass ``density`` × hull
+  volume and the benchmark's object friction; a table box lies under them.
 
 :class:`TwinCheckedPlanner` wraps a planner (usually the collision-checked MAP planner): it
 builds the twin of each view in a world of its own, executes every candidate there with the
@@ -95,7 +97,11 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
         if len(cells) < min_voxels:
             continue
         centres = np.stack([axis[cells[:, 0]], axis[cells[:, 1]], up[cells[:, 2]]], -1)
-        verts = np.concatenate([centres, P[point_label == c]])
+        corners = np.stack(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5], indexing="ij"),
+                           -1).reshape(-1, 3) * voxel
+        cover = (centres[:, None] + corners[None]).reshape(-1, 3)
+        cover[:, 2] = np.maximum(cover[:, 2], TABLE_HEIGHT + 0.001)  # not into the table
+        verts = np.concatenate([cover, P[point_label == c]])
         try:
             hull = ConvexHull(verts)
         except QhullError:  # flat or degenerate: nothing to grasp in it

@@ -62,12 +62,12 @@ def test_the_twin_holds_the_completed_block(scene):
         bodies = twin_scene(twin, _block_occupancy, cloud, density=500.0)
         assert len(bodies) == 1
         lo, hi = (np.array(v) for v in twin.p.getAABB(bodies[0]))
-        # Cell centres inside the block and the observed points on its faces: within a cell
-        # (7.5 mm) of the block's faces, plus pybullet's collision margin.
-        np.testing.assert_allclose(lo, CENTRE - HALF, atol=0.0075 + 0.002)
-        np.testing.assert_allclose(hi, CENTRE + HALF, atol=0.0075 + 0.002)
-        mass = twin.p.getDynamicsInfo(bodies[0], -1)[0]
-        assert 0.5 * 500 * np.prod(2 * HALF) < mass <= 500 * np.prod(2 * HALF) * 1.2
+        # The whole cells whose centres lie in the block, and the observed points on its faces:
+        # within half a cell (3.75 mm) of the block's faces, plus pybullet's collision margin.
+        np.testing.assert_allclose(lo, CENTRE - HALF, atol=0.00375 + 0.002)
+        np.testing.assert_allclose(hi, CENTRE + HALF, atol=0.00375 + 0.002)
+        mass, volume = twin.p.getDynamicsInfo(bodies[0], -1)[0], np.prod(2 * HALF)
+        assert 0.7 * 500 * volume < mass < 1.6 * 500 * volume
     with World() as empty:
         assert twin_scene(empty, lambda c, q: np.zeros(len(q)), cloud) == []
 
