@@ -470,7 +470,8 @@ class _VariantPlanners:
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
-            planner = TwinCheckedPlanner(planner, density=self.twin_density or TWIN_DENSITY)
+            density = TWIN_DENSITY if self.twin_density is None else self.twin_density
+            planner = TwinCheckedPlanner(planner, density=density)
         if variant.reachability:
             planner = _ReachPerRound(planner)
         return planner
@@ -492,8 +493,9 @@ def _evaluation_variants(planners, collision_check: bool, require_reachability: 
         for checked in ([True] if checked_only else [False, True] if collision_check
                         else [False]):
             key = f"{name}+cc" if checked else name
-            rows = [(key, False)] if not (checked and twinned) else (
-                [(f"{key}+twin", True)] if checked_only else [(key, False), (f"{key}+twin", True)])
+            with_twin = checked and twinned
+            rows = [] if with_twin and checked_only else [(key, False)]
+            rows += [(f"{key}+twin", True)] if with_twin else []
             for k, with_twin in rows:
                 variants.append(Variant(k, name, checked, False, with_twin))
                 if require_reachability:
@@ -582,9 +584,9 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "occupancy network with its candidates tried first in a physics twin of "
                    "the view (convex hulls of the completed shapes); those that lift something "
                    "there go first")
-@click.option("--twin-density", type=click.FloatRange(min=50.0, max=5000.0), default=500.0,
-              show_default=True,
-              help="with --twin-check: density (kg/m³) that gives the twin's shapes their mass")
+@click.option("--twin-density", type=click.FloatRange(min=50.0, max=5000.0), default=None,
+              help="with --twin-check: density (kg/m³) that gives the twin's shapes their mass "
+                   "(default: 500)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -625,7 +627,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if twin_check and not collision_check:
         raise click.UsageError("--twin-check is an option of --collision-check, which is not "
                                "given")
-    if twin_density != 500.0 and not twin_check:
+    if twin_density is not None and not twin_check:
         raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
     variants = _evaluation_variants(planners, collision_check, require_reachability,
                                     checked_only, twin_check)
@@ -641,8 +643,9 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
     if twin_check:
-        from sbi_grasp.twin import TWIN_VOXEL
+        from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
 
+        twin_density = TWIN_DENSITY if twin_density is None else twin_density
         stamp["twin"] = {"voxel": TWIN_VOXEL, "density": twin_density}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,

@@ -60,7 +60,7 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
     from scipy import ndimage
     from scipy.spatial import ConvexHull, QhullError
 
-    from sbi_grasp.sim.scene import TABLE_HALF_EXTENTS, TABLE_LATERAL_FRICTION, VGN_DYNAMICS
+    from sbi_grasp.sim.scene import VGN_DYNAMICS, _add_table
 
     if not (np.isfinite(voxel) and 0.002 <= voxel <= 0.03):
         raise ValueError(f"voxel must be a cell size in [0.002, 0.03] m, got {voxel}")
@@ -73,12 +73,7 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
         raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
     friction = VGN_DYNAMICS["object_lateral_friction"] if friction is None else friction
     p = world.p
-    table = p.createCollisionShape(p.GEOM_BOX, halfExtents=list(TABLE_HALF_EXTENTS))
-    table_id = p.createMultiBody(
-        baseMass=0.0, baseCollisionShapeIndex=table,
-        basePosition=[WORKSPACE_SIZE / 2, WORKSPACE_SIZE / 2,
-                      TABLE_HEIGHT - TABLE_HALF_EXTENTS[2]])
-    p.changeDynamics(table_id, -1, lateralFriction=TABLE_LATERAL_FRICTION)
+    _add_table(world, (0.0, 0.0, 0.0))  # the scenes' table at its nominal pose
 
     n = int(round(WORKSPACE_SIZE / voxel))
     nz = int(round((WORKSPACE_SIZE - TABLE_HEIGHT) / voxel))
@@ -91,14 +86,14 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
     inside = ((cell >= 0) & (cell < [n, n, nz])).all(-1)
     point_label = np.zeros(len(P), dtype=int)
     point_label[inside] = labels[tuple(cell[inside].T)]
+    corners = np.stack(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5], indexing="ij"),
+                       -1).reshape(-1, 3) * voxel
     bodies = []
     for c in range(1, count + 1):
         cells = np.argwhere(labels == c)
         if len(cells) < min_voxels:
             continue
         centres = np.stack([axis[cells[:, 0]], axis[cells[:, 1]], up[cells[:, 2]]], -1)
-        corners = np.stack(np.meshgrid([-0.5, 0.5], [-0.5, 0.5], [-0.5, 0.5], indexing="ij"),
-                           -1).reshape(-1, 3) * voxel
         cover = (centres[:, None] + corners[None]).reshape(-1, 3)
         cover[:, 2] = np.maximum(cover[:, 2], TABLE_HEIGHT + 0.001)  # not into the table
         verts = np.concatenate([cover, P[point_label == c]])
@@ -126,7 +121,7 @@ class TwinCheckedPlanner:
         voxel, density: of :func:`twin_scene`.
         max_candidates: the first candidates tried in the twin (the rest keep their place).
         dynamics: the hand's ``finger_force``, ``lateral_friction`` and ``spinning_friction``
-            in the twin (default: the benchmark's, ``sbi_grasp.sim.scene.VGN_DYNAMICS``).
+            in the twin (default: the benchmark's, ``sbi_grasp.sim.scene.VGN_GRASP_DYNAMICS``).
 
     Attributes:
         last: of the last plan, ``twin_success`` (bool per tried candidate, in the planner's
@@ -139,7 +134,7 @@ class TwinCheckedPlanner:
     def __init__(self, planner: Any, occupancy: OccupancyQuery | None = None, *,
                  voxel: float = TWIN_VOXEL, density: float = TWIN_DENSITY,
                  max_candidates: int = 20, dynamics: dict | None = None) -> None:
-        from sbi_grasp.sim.scene import VGN_DYNAMICS
+        from sbi_grasp.sim.scene import VGN_GRASP_DYNAMICS
 
         if occupancy is None:
             occupancy = (getattr(planner, "occupancy_probability", None)
@@ -154,9 +149,7 @@ class TwinCheckedPlanner:
             raise ValueError(f"density must be positive, got {density}")
         self.planner, self.occupancy = planner, occupancy
         self.voxel, self.density, self.max_candidates = float(voxel), float(density), max_candidates
-        self.dynamics = dynamics or {"finger_force": VGN_DYNAMICS["finger_force"],
-                                     "lateral_friction": VGN_DYNAMICS["finger_lateral_friction"],
-                                     "spinning_friction": VGN_DYNAMICS["finger_spinning_friction"]}
+        self.dynamics = dict(dynamics or VGN_GRASP_DYNAMICS)
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + twin"
         self.last: dict = {}
 

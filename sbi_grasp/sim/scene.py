@@ -103,6 +103,7 @@ __all__ = [
     "pile_scale_range",
     "DYNAMICS",
     "VGN_DYNAMICS",
+    "VGN_GRASP_DYNAMICS",
     "check_dynamics",
     "FRICTION_PRIORS",
     "check_friction_prior",
@@ -119,6 +120,10 @@ FRICTION_PRIORS = {"paper": (1.0, 2.0), "robust": (0.5, 2.0)}
 VGN_DYNAMICS = {"finger_force": 20.0, "finger_lateral_friction": 1.0,
                 "finger_spinning_friction": 0.1, "object_lateral_friction": 1.0,
                 "object_spinning_friction": 0.0}
+#: ``GraspSimulator.execute``'s hand keywords under VGN's dynamics (see ``Scene.grasp_dynamics``).
+VGN_GRASP_DYNAMICS = {"finger_force": VGN_DYNAMICS["finger_force"],
+                      "lateral_friction": VGN_DYNAMICS["finger_lateral_friction"],
+                      "spinning_friction": VGN_DYNAMICS["finger_spinning_friction"]}
 #: Half-extents (m) of the table box; its top is at z = TABLE_HEIGHT and its bottom at z = 0.
 TABLE_HALF_EXTENTS = (0.25, 0.25, TABLE_HEIGHT / 2)
 #: Lateral friction of the table (VGN's plane).
@@ -349,9 +354,7 @@ class Scene:
         """
         check_dynamics(dynamics)
         if dynamics == "vgn":
-            return {"finger_force": VGN_DYNAMICS["finger_force"],
-                    "lateral_friction": VGN_DYNAMICS["finger_lateral_friction"],
-                    "spinning_friction": VGN_DYNAMICS["finger_spinning_friction"]}
+            return dict(VGN_GRASP_DYNAMICS)
         return {"finger_force": self.latent.finger_force, "lateral_friction": 1.0,
                 "spinning_friction": 1.0}
 

@@ -7,16 +7,17 @@ import numpy as np
 import pybullet
 import pytest
 
+from sbi_grasp.evaluation.protocol import FunctionPlanner
 from sbi_grasp.geometry import TABLE_HEIGHT, TOP_DOWN
 from sbi_grasp.perception import point_cloud
 from sbi_grasp.sim.camera import CameraIntrinsics, look_at, render_depth
 from sbi_grasp.sim.gripper import REASONS, GraspSimulator
+from sbi_grasp.sim.scene import VGN_GRASP_DYNAMICS
 from sbi_grasp.sim.world import World
 from sbi_grasp.twin import TwinCheckedPlanner, twin_scene
 
 HALF = np.array([0.02, 0.02, 0.03])  # a 4 x 4 x 6 cm block
 CENTRE = np.array([0.15, 0.15, TABLE_HEIGHT + HALF[2]])
-VGN = {"finger_force": 20.0, "lateral_friction": 1.0, "spinning_friction": 0.1}
 
 
 def _box(p, half, position, mass=0.0):
@@ -42,14 +43,9 @@ def scene():
     world.close()
 
 
-class _Fixed:
-    name = "fixed"
-
-    def __init__(self, grasps):
-        self.grasps = grasps
-
-    def plan(self, points, rng):
-        return self.grasps
+def _Fixed(grasps):
+    """A planner that proposes the same ranked list every time."""
+    return FunctionPlanner("fixed", lambda points, rng: grasps)
 
 
 def _top_down(x, y, z):
@@ -89,7 +85,7 @@ def test_candidates_that_lift_in_the_twin_go_first(scene):
     assert last["twin_bodies"] == 1 and last["twin_lifts"] == 1
     assert last["chosen_twin"] is True and last["twin_pick"] == 2
     assert planner.name == "fixed + twin"
-    real = GraspSimulator(world).execute(ranked, [block], **VGN)
+    real = GraspSimulator(world).execute(ranked, [block], **VGN_GRASP_DYNAMICS)
     assert [REASONS[r] for r in real.reason][2] == "success"
     assert not real.success[:2].any()
     # Nothing lifts in the twin: the planner's order stands.
