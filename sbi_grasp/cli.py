@@ -408,6 +408,9 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
 
 #: The model folder option each planner reads (``None``: needs no model; a planner not listed
 #: reads ``--model-dir``).
+#: The planners a ranker (``evaluate --ranker``) can reorder: those of ``--model-dir``.
+_RANKED = ("map6", "map6-ref", "sample6", "best-uniform", "best-p0")
+
 _MODEL_OPTION = {"map6": "--model-dir", "map6-ref": "--model-dir", "sample6": "--model-dir",
                  "best-uniform": "--model-dir", "best-p0": "--model-dir",
                  "map6-topdown": "--model-dir-topdown", "map4": "--model-dir-4dof",
@@ -448,8 +451,9 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None, twin_density=None) -> None:
+                 oracle_from=None, backoff=None, twin_density=None, ranker=None) -> None:
         self.model_dir = model_dir
+        self.ranker = ranker
         self.twin_density = twin_density
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
@@ -467,6 +471,10 @@ class _VariantPlanners:
 
             planner = CollisionCheckedPlanner(
                 planner, backoff=BACKOFF if self.backoff is None else self.backoff)
+        if variant.rank:
+            from inference.ranker import RankedCheckedPlanner
+
+            planner = RankedCheckedPlanner(planner, self.ranker)
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
@@ -478,10 +486,13 @@ class _VariantPlanners:
 
 
 def _evaluation_variants(planners, collision_check: bool, require_reachability: bool,
-                         checked_only: bool = False, twin: bool = False) -> list:
-    """The table's rows: every planner, and its checked / twin-checked / reachable variants (not
-    the oracle, which tries its grasps in the simulator); ``checked_only`` keeps each planner's
-    most checked row only. The twin needs an occupancy network: not the heuristic's rows."""
+                         checked_only: bool = False, twin: bool = False,
+                         rank: bool = False) -> list:
+    """The table's rows: every planner, and its checked / ranked / twin-checked / reachable
+    variants (not the oracle, which tries its grasps in the simulator). ``checked_only`` keeps
+    each planner's most checked rows only: those with the ranker when one is given (with and
+    without the twin), else the twin's, else the checked one. The twin needs an occupancy
+    network, the ranker the 6-DoF model of ``--model-dir``: neither has heuristic rows."""
     from sbi_grasp.evaluation import Variant
 
     variants = []
@@ -490,16 +501,22 @@ def _evaluation_variants(planners, collision_check: bool, require_reachability: 
             variants.append(Variant("oracle", name))
             continue
         twinned = twin and name != "heuristic"
+        ranked = rank and name in _RANKED
         for checked in ([True] if checked_only else [False, True] if collision_check
                         else [False]):
             key = f"{name}+cc" if checked else name
-            with_twin = checked and twinned
-            rows = [] if with_twin and checked_only else [(key, False)]
-            rows += [(f"{key}+twin", True)] if with_twin else []
-            for k, with_twin in rows:
-                variants.append(Variant(k, name, checked, False, with_twin))
+            rows = [(key, False, False)]
+            if checked:
+                rows += [(f"{key}+rank", True, False)] if ranked else []
+                rows += [(f"{k}+twin", r, True) for k, r, _ in list(rows)] if twinned else []
+            if checked_only:
+                top = max((r, t) for _, r, t in rows)
+                rows = [row for row in rows if row[1] == top[0] and (top[0] or row[2] == top[1])]
+            for k, with_rank, with_twin in rows:
+                variants.append(Variant(k, name, checked, False, with_twin, with_rank))
                 if require_reachability:
-                    variants.append(Variant(f"{k}+reach", name, checked, True, with_twin))
+                    variants.append(Variant(f"{k}+reach", name, checked, True, with_twin,
+                                            with_rank))
     return variants
 
 
@@ -587,6 +604,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 @click.option("--twin-density", type=click.FloatRange(min=50.0, max=5000.0), default=None,
               help="with --twin-check: density (kg/m³) that gives the twin's shapes their mass "
                    "(default: 500)")
+@click.option("--ranker", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+              default=None,
+              help="with --collision-check: also run the 6-DoF planners with their checked "
+                   "candidates reordered by this ranking ensemble (python -m inference.ranker "
+                   "train; rows P+cc+rank, and P+cc+rank+twin with --twin-check)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -601,8 +623,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, twin_check, twin_density, backoff, workers, out,
-             per_object) -> None:
+             collision_check, checked_only, twin_check, twin_density, ranker, backoff, workers,
+             out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -629,8 +651,21 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                                "given")
     if twin_density is not None and not twin_check:
         raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
+    if ranker is not None and not collision_check:
+        raise click.UsageError("--ranker is an option of --collision-check, which is not given")
+    if ranker is not None and not set(planners) & set(_RANKED):
+        raise click.UsageError(f"--ranker reorders the planners {', '.join(_RANKED)}; none is "
+                               "requested")
+    if ranker is not None:
+        from inference.ranker import load_ranker
+
+        try:
+            load_ranker(ranker)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input
+            raise click.BadParameter(f"{ranker} is not a ranking ensemble: {err}",
+                                     param_hint="--ranker") from err
     variants = _evaluation_variants(planners, collision_check, require_reachability,
-                                    checked_only, twin_check)
+                                    checked_only, twin_check, ranker is not None)
 
     def path(p):
         return None if p is None else str(Path(p).resolve())
@@ -647,9 +682,15 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
 
         twin_density = TWIN_DENSITY if twin_density is None else twin_density
         stamp["twin"] = {"voxel": TWIN_VOXEL, "density": twin_density}
+    if ranker is not None:
+        import hashlib
+
+        stamp["ranker"] = {"path": path(ranker),
+                           "sha256": hashlib.sha256(Path(ranker).read_bytes()).hexdigest()[:16]}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, twin_density)
+                               oracle_from, backoff, twin_density,
+                               None if ranker is None else str(Path(ranker).resolve()))
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -239,7 +239,8 @@ class CollisionCheckedPlanner:
             freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
             as planned), ``backed_off`` (flagged ones a back-off freed), ``chosen``, what the
             first returned candidate is (``"free"``, ``"backed_off"`` or ``"flagged"``), and
-            ``chosen_backoff``, how far it was moved (``None`` when flagged).
+            ``chosen_backoff``, how far it was moved (``None`` when flagged), and ``order``,
+            the planner's index of each returned candidate.
     """
 
     def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
@@ -298,7 +299,8 @@ class CollisionCheckedPlanner:
                      "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
                      "backed_off": int(repaired.sum()), "chosen": chosen,
                      "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
-                                        else None)}
+                                        else None),
+                     "order": order}
         return out[order]
 
     def _flags(self, points: np.ndarray,

@@ -43,14 +43,16 @@ PlannerFactory = Callable[["Variant"], Any]
 
 @dataclass(frozen=True)
 class Variant:
-    """One row of the table: a planner, optionally behind the cloud check, the twin and the
-    arm."""
+    """One row of the table: a planner, optionally behind the cloud check, the ranker (its
+    checked candidates reordered by :class:`inference.ranker.RankedCheckedPlanner`), the twin
+    and the arm."""
 
     key: str
     planner: str
     collision_check: bool = False
     reachability: bool = False
     twin: bool = False
+    rank: bool = False
 
 
 def _round_dict(record: RoundRecord, variant: Variant, planner_name: str, seed: int,

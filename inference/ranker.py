@@ -1,0 +1,308 @@
+"""A ranking round: the checked planner's own candidates, labelled by the simulator.
+
+SNRE's rounds learn p(S=1 | h, P) where their proposals put grasps: p_0 and the tempered
+posterior. The planner does not execute draws of either: it executes the first of the 20 MAP
+candidates that the collision check leaves, refined by gradient ascent and backed off along
+their approach. Some candidate of that list lifts an object in nearly every view, the first
+one in about four of five (BENCHMARKS.md, "Re-ranking the checked candidates"): what misses is
+the order among them.
+
+This module learns that order where the planner works:
+
+* :func:`collect` runs clutter-removal rounds on *training* objects with the learned 6-DoF
+  planner behind the check, executes every checked candidate of every view in the simulator
+  (each from the same state, the strict contact rule), then executes the check's first choice
+  and goes on. One file per round (``<scenario>/round<r>.npz``, written under a temporary name
+  and renamed), so a killed collection resumes.
+* :func:`train_ranker` trains a ratio ensemble r̂_c on those views (the networks and loss of
+  :func:`inference.nre.train_ensemble`): within a view all candidates come from the same
+  proposal, so r̂_c orders them as p(S=1 | h, P) does.
+* :class:`RankedCheckedPlanner` reorders the checked candidates by r̂_c: those the check passed
+  (free or backed off) by the ranker's log ratio, the flagged ones after them.
+
+    python -m inference.ranker collect --objects ../shared/assets/vgn/pile --scenario packed \\
+        --rounds 0:200 --out runs/ranker/data
+    python -m inference.ranker train runs/ranker/data --out runs/ranker/ranker.pt
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["collect", "load_views", "train_ranker", "RankedCheckedPlanner", "RANK_SEED"]
+
+#: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
+RANK_SEED = 1000
+#: Status of a checked candidate: predicted free, backed off to a free pose, still flagged.
+FREE, BACKED_OFF, FLAGGED = 0, 1, 2
+_KEYS = ("points", "grasps", "status", "success", "reason", "log_prob", "rank")
+
+
+def _save_round(path: Path, views: list[dict], meta: dict) -> None:
+    arrays = ({k: np.stack([v[k] for v in views]) for k in _KEYS} if views else
+              {k: np.zeros((0,)) for k in _KEYS})
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, meta=json.dumps(meta), **arrays)
+    os.replace(tmp, path)
+
+
+def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
+            rounds: tuple[int, int] = (0, 100), seed: int = RANK_SEED, dynamics: str = "vgn",
+            model_dir: str | Path | None = None, progress: bool = True) -> Path:
+    """Label every checked candidate of the views of rounds ``rounds[0] … rounds[1] - 1``.
+
+    Args:
+        out_dir: where ``<scenario>/round<r>.npz`` are written (finished rounds are skipped).
+        objects: the object set; its ``train`` split is used (the committed held-out objects
+            and any test folder are never seen).
+        scenario: ``"packed"`` or ``"pile"``.
+        rounds: first and last (excluded) round index of seed ``seed``.
+        dynamics: the grasps' dynamics (``"vgn"``: the benchmark's contact parameters).
+        model_dir: the 6-DoF planner's model (``None``: the shipped ``packed_6dof``).
+
+    Each file holds per view the cloud ``points (V, N, 3)``, the checked candidates as
+    executed ``grasps (V, K, 7)`` in the check's order, their ``status`` (:data:`FREE`,
+    :data:`BACKED_OFF`, :data:`FLAGGED`), ``success``, failure ``reason``, the MAP's
+    ``log_prob`` and ``rank`` (place in the MAP's order).
+    """
+    import torch
+    from tqdm.auto import tqdm
+
+    from inference.models_store import load_trained
+    from inference.planner import MapPlanner
+    from sbi_grasp.collision import CollisionCheckedPlanner
+    from sbi_grasp.evaluation.protocol import (
+        ClutterConfig,
+        FunctionPlanner,
+        RoundStreams,
+        _execute_in_place,
+        run_round,
+    )
+    from sbi_grasp.sim.assets import object_set
+    from sbi_grasp.sim.gripper import GraspSimulator
+    from sbi_grasp.sim.world import World
+
+    first, last = (int(r) for r in rounds)
+    if not 0 <= first < last:
+        raise ValueError(f"rounds must be (first, last) with 0 <= first < last, got {rounds}")
+    config = ClutterConfig(objects=str(objects), split="train", scenario=scenario,
+                           dynamics=dynamics, rounds=last)
+    objs = object_set(config.objects, split="train")
+    out = Path(out_dir) / scenario
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    trained = load_trained(model_dir, model="packed_6dof")
+    inner = MapPlanner(trained.occupancy, trained.ratios, trained.model)
+    check = CollisionCheckedPlanner(inner)
+    todo = [r for r in range(first, last) if not (out / f"round{r:05d}.npz").exists()]
+    meta = {"objects": str(objects), "split": "train", "scenario": scenario, "seed": seed,
+            "dynamics": dynamics, "model_dir": None if model_dir is None else str(model_dir),
+            "contact": "strict"}
+    with World() as world:
+        for r in tqdm(todo, desc=f"collect {scenario}", unit="round", disable=not progress):
+            views: list[dict] = []
+            current: dict = {}
+            state: dict = {"sim": None}
+
+            def plan(points, rng, current=current):
+                grasps = check.plan(points, rng)
+                order = check.last["order"]
+                hits, moved = check.last["collides"], check.last["backoff"]
+                status = np.where(~hits, FREE, np.where(np.isfinite(moved), BACKED_OFF, FLAGGED))
+                current.update(points=np.asarray(points, np.float32),
+                               grasps=np.asarray(grasps, np.float32),
+                               status=status[order].astype(np.int8),
+                               log_prob=inner.last["log_probs"].cpu().numpy()[order]
+                               .astype(np.float32),
+                               rank=np.asarray(order, np.int16))
+                return grasps
+
+            def execute(scene, grasp, state=state, views=views, current=current):
+                if state["sim"] is None:
+                    state["sim"] = GraspSimulator(world)
+                sim, dyn = state["sim"], scene.grasp_dynamics(config.dynamics)
+                o = sim.execute(current["grasps"].astype(float), scene.object_ids,
+                                allow_contact=False, **dyn)
+                views.append({**current, "success": o.success.astype(bool),
+                              "reason": o.reason.astype(np.int8)})
+                return _execute_in_place(sim, scene, grasp, dyn, False)
+
+            t0 = time.perf_counter()
+            run_round(world, FunctionPlanner("collect", plan), objs, RoundStreams(seed, r),
+                      config, execute=execute)
+            _save_round(out / f"round{r:05d}.npz", views,
+                        {**meta, "round": r, "seconds": time.perf_counter() - t0})
+    return out
+
+
+def load_views(folders, rounds: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+    """Every view of the round files under ``folders`` (``<scenario>/round<r>.npz``), stacked;
+    ``rounds`` keeps rounds ``first … last - 1`` only. Adds ``round`` and ``scenario`` per view.
+    """
+    parts: dict[str, list] = {k: [] for k in (*_KEYS, "round", "scenario")}
+    for folder in [folders] if isinstance(folders, str | Path) else folders:
+        for f in sorted(Path(folder).glob("*/round*.npz")):
+            r = int(f.stem[5:])
+            if rounds is not None and not rounds[0] <= r < rounds[1]:
+                continue
+            with np.load(f, allow_pickle=False) as z:
+                if z["success"].ndim != 2:
+                    continue  # a round with no view
+                n = len(z["success"])
+                for k in _KEYS:
+                    parts[k].append(z[k])
+                parts["round"].append(np.full(n, r))
+                parts["scenario"].append(np.full(n, f.parent.name))
+    if not parts["success"]:
+        raise ValueError(f"no labelled views under {folders}")
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = None,
+                 rounds: tuple[int, int] | None = None, members: int = 3, epochs: int = 40,
+                 batch_size: int = 256, patience: int = 8, seed: int = 0,
+                 progress: bool = True) -> dict[str, Any]:
+    """Train the ranking ensemble r̂_c on collected views and save it to ``out``.
+
+    The ensemble reads the occupancy planes of the 6-DoF model it ranks for (``model_dir``,
+    default the shipped one), frozen; its member configuration is that model's last round's.
+    Returns the training summary (views, candidates, success rate, histories).
+    """
+    import torch
+
+    from inference.models_store import load_trained
+    from inference.nre import train_ensemble
+    from sbi_grasp.nets.checkpoint import save_checkpoint
+
+    data = load_views(folders, rounds)
+    trained = load_trained(model_dir, model="packed_6dof")
+    config = trained.ratios[-1].config.member
+    t0 = time.perf_counter()
+    ensemble = train_ensemble(
+        config, trained.occupancy, torch.as_tensor(data["points"]),
+        torch.as_tensor(data["grasps"]), torch.as_tensor(data["success"]), n_members=members,
+        seed=seed, progress=progress, epochs=epochs, batch_size=batch_size, patience=patience)
+    summary = {"views": int(len(data["success"])), "candidates": int(data["success"].size),
+               "success_rate": float(data["success"].mean()),
+               "seconds": time.perf_counter() - t0, "members": members,
+               "histories": getattr(ensemble, "training_histories", None)}
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(out, ensemble, ensemble.config, extra={
+        "ranker": {k: v for k, v in summary.items() if k != "histories"},
+        "data": [str(f) for f in ([folders] if isinstance(folders, str | Path) else folders)]})
+    return summary
+
+
+def load_ranker(path: str | Path):
+    """A ranking ensemble saved by :func:`train_ranker`."""
+    from sbi_grasp.nets.checkpoint import load_checkpoint
+
+    ensemble, _, _ = load_checkpoint(path, kind="RatioEnsemble")
+    return ensemble.eval()
+
+
+class RankedCheckedPlanner:
+    """The collision check's candidates reordered by a ranking ensemble's log ratio.
+
+    Args:
+        check: a :class:`~sbi_grasp.collision.CollisionCheckedPlanner` over a planner built on
+            a trained run (its ``posterior`` encodes the view).
+        ranker: the ensemble of :func:`train_ranker` (or a path to it).
+
+    The candidates the check passed (predicted free or backed off to a free pose) go first, by
+    the ranker's log ratio, highest first; the flagged ones follow in the check's order.
+
+    Attributes:
+        last: the check's scalars but those about its first choice, plus ``rank_pick`` (the
+            check's place of the first returned candidate) and ``rank_seconds``.
+    """
+
+    def __init__(self, check, ranker) -> None:
+        if isinstance(ranker, str | os.PathLike):
+            ranker = load_ranker(ranker)
+        self.check, self.ranker = check, ranker
+        self.name = f"{getattr(check, 'name', type(check).__name__)} + ranker"
+        self.occupancy = getattr(check, "occupancy", None)
+        self.last: dict = {}
+
+    def scores(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
+        """The ranker's log ratio of ``grasps (K, 7)`` in the view ``points``: ``(K,)``."""
+        import torch
+
+        from inference.posterior import GraspPosterior
+
+        inner = self.check.planner
+        post = GraspPosterior(points, inner.occupancy, [self.ranker], model=inner.model,
+                              device=inner.device)
+        with torch.no_grad():
+            return post.log_ratio(torch.as_tensor(grasps, dtype=torch.float32)).cpu().numpy()
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        grasps = np.asarray(self.check.plan(points, rng))
+        facts = getattr(self.check, "last", {})
+        self.last = {k: v for k, v in facts.items()
+                     if (np.isscalar(v) or v is None) and not k.startswith("chosen")}
+        if len(grasps) == 0:
+            return grasps
+        t0 = time.perf_counter()
+        hits, moved = facts["collides"], facts["backoff"]
+        passed = (~hits | np.isfinite(moved))[facts["order"]]
+        score = self.scores(points, grasps)
+        good = np.flatnonzero(passed)
+        good = good[np.argsort(-score[good], kind="stable")]
+        order = np.concatenate([good, np.flatnonzero(~passed)])
+        self.last.update(rank_pick=int(order[0]), rank_seconds=time.perf_counter() - t0,
+                         chosen=str(np.array(["free", "backed_off", "flagged"])[
+                             0 if not hits[facts["order"][order[0]]] else
+                             1 if passed[order[0]] else 2]))
+        return grasps[order]
+
+    def close(self) -> None:
+        close = getattr(self.check, "close", None)
+        if close is not None:
+            close()
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m inference.ranker", description=__doc__.split(
+        "\n\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    c = sub.add_parser("collect", help="label every checked candidate on training scenes")
+    c.add_argument("--objects", required=True, help="object set (its train split is used)")
+    c.add_argument("--scenario", choices=("packed", "pile"), default="packed")
+    c.add_argument("--rounds", default="0:100", help="first:last (last excluded)")
+    c.add_argument("--seed", type=int, default=RANK_SEED)
+    c.add_argument("--model-dir", default=None)
+    c.add_argument("--out", required=True)
+    t = sub.add_parser("train", help="train the ranking ensemble on collected views")
+    t.add_argument("data", nargs="+", help="collection folders")
+    t.add_argument("--out", required=True, help="checkpoint written")
+    t.add_argument("--rounds", default=None, help="first:last rounds used (default: all)")
+    t.add_argument("--members", type=int, default=3)
+    t.add_argument("--epochs", type=int, default=40)
+    t.add_argument("--model-dir", default=None)
+    args = ap.parse_args(argv)
+
+    def span(text):
+        return None if text is None else tuple(int(x) for x in text.split(":"))
+
+    if args.cmd == "collect":
+        collect(args.out, objects=args.objects, scenario=args.scenario, rounds=span(args.rounds),
+                seed=args.seed, model_dir=args.model_dir)
+    else:
+        s = train_ranker(args.data, args.out, model_dir=args.model_dir, rounds=span(args.rounds),
+                         members=args.members, epochs=args.epochs)
+        print(f"{s['views']} views, {s['candidates']} candidates ({s['success_rate']:.1%} "
+              f"lift), trained in {s['seconds']:.0f} s; written to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

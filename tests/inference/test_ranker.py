@@ -1,0 +1,140 @@
+"""The ranking round: candidates labelled on training scenes (real planner, check and
+simulator), a ranker trained on them, and the planner that reorders by it."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from inference.models_store import load_trained
+from inference.planner import MapPlanner
+from inference.ranker import (
+    BACKED_OFF,
+    FLAGGED,
+    FREE,
+    RankedCheckedPlanner,
+    collect,
+    load_ranker,
+    load_views,
+    train_ranker,
+)
+from sbi_grasp.cli import main
+from sbi_grasp.collision import CollisionCheckedPlanner
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory):
+    root = tmp_path_factory.mktemp("ranker")
+    collect(root / "data", objects="pybullet_random", scenario="packed", rounds=(0, 1),
+            progress=False)
+    return root
+
+
+def test_collect_labels_every_checked_candidate_and_resumes(collected):
+    f = collected / "data" / "packed" / "round00000.npz"
+    assert f.exists() and not list(f.parent.glob("*.tmp*"))
+    views = load_views(collected / "data")
+    n, k = views["success"].shape
+    assert n >= 1 and k == 20 and views["points"].shape == (n, 2048, 3)
+    assert views["grasps"].shape == (n, k, 7) and views["success"].dtype == bool
+    # the check's order: free, then backed off, then flagged; every MAP candidate once
+    assert (np.diff(views["status"], axis=1) >= 0).all()
+    assert set(np.unique(views["status"])) <= {FREE, BACKED_OFF, FLAGGED}
+    assert all(sorted(r) == list(range(k)) for r in views["rank"])
+    assert np.allclose(np.linalg.norm(views["grasps"][..., 3:], axis=-1), 1.0, atol=1e-4)
+    # failures carry a reason, successes the reason "success" (0)
+    assert ((views["reason"] == 0) == views["success"]).all()
+    # a finished round is not collected again
+    mtime = os.path.getmtime(f)
+    collect(collected / "data", objects="pybullet_random", scenario="packed", rounds=(0, 1),
+            progress=False)
+    assert os.path.getmtime(f) == mtime
+    with pytest.raises(ValueError, match="rounds must be"):
+        collect(collected / "data", objects="pybullet_random", rounds=(3, 3))
+
+
+def test_the_ranker_learns_an_order_within_views(collected, tmp_path):
+    """Trained on labels that depend on the grasp alone (its height above the view's median
+    candidate), the ranker must order held-in candidates by them: a within-view AUC of 0.5 is
+    chance, 0.7 is a loose bound a few epochs reach (the label is a smooth function of h)."""
+    data = collected / "data"
+    views = load_views(data)
+    z = views["grasps"][..., 2]
+    synthetic = tmp_path / "synthetic" / "packed"
+    synthetic.mkdir(parents=True)
+    arrays = {k: views[k] for k in ("points", "grasps", "status", "log_prob", "rank")}
+    arrays["success"] = z > np.median(z, axis=1, keepdims=True)
+    arrays["reason"] = np.where(arrays["success"], 0, 1).astype(np.int8)
+    np.savez(synthetic / "round00000.npz", meta=json.dumps({}), **arrays)
+    path = tmp_path / "ranker.pt"
+    summary = train_ranker(tmp_path / "synthetic", path, members=1, epochs=60, patience=60,
+                           batch_size=20 * len(z), progress=False)
+    assert summary["views"] == len(z) and path.exists()
+    ranker = load_ranker(path)
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    planner = RankedCheckedPlanner(check, ranker)
+    aucs = []
+    for i in range(len(z)):
+        s = planner.scores(views["points"][i], views["grasps"][i])
+        pos, neg = s[arrays["success"][i]], s[~arrays["success"][i]]
+        aucs.append((pos[:, None] > neg[None]).mean())
+    assert np.mean(aucs) > 0.7, aucs
+
+
+def test_the_ranked_planner_puts_passed_candidates_first_by_score(collected):
+    views = load_views(collected / "data")
+    points = views["points"][0]
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    # a ranker of the model's own last round stands in for a trained one: any ensemble orders
+    planner = RankedCheckedPlanner(check, trained.ratios[-1])
+    out = planner.plan(points, np.random.default_rng(3))
+    checked = check.plan(points, np.random.default_rng(3))
+    assert out.shape == checked.shape
+    place = [int(np.flatnonzero((checked == g).all(1))[0]) for g in out]
+    assert sorted(place) == list(range(len(checked)))  # a permutation of the check's list
+    facts = check.last
+    passed = (~facts["collides"] | np.isfinite(facts["backoff"]))[facts["order"]]
+    n = int(passed.sum())
+    assert passed[place[:n]].all() and not passed[place[n:]].any()
+    assert place[n:] == sorted(place[n:])  # flagged ones keep the check's order
+    s = planner.scores(points, out[:n])
+    assert (np.diff(s) <= 1e-5).all()
+    assert planner.last["rank_pick"] == place[0]
+    assert planner.last["chosen"] in ("free", "backed_off", "flagged")
+
+
+def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("SBI_GRASP_OBJECTS", raising=False)
+    path = tmp_path / "r.pt"
+    train_ranker(collected / "data", path, members=1, epochs=1, progress=False)
+
+    def run(args):
+        return CliRunner().invoke(main, ["evaluate", *args])
+
+    res = run(["--planner", "map6", "--ranker", str(path)])
+    assert res.exit_code == 2 and "--ranker is an option of --collision-check" in res.output
+    res = run(["--planner", "heuristic", "--collision-check", "--ranker", str(path)])
+    assert res.exit_code == 2 and "none is requested" in res.output
+    junk = tmp_path / "junk.pt"
+    torch.save({"a": 1}, junk)
+    res = run(["--planner", "map6", "--collision-check", "--ranker", str(junk)])
+    assert res.exit_code == 2 and "is not a ranking ensemble" in res.output
+    out = tmp_path / "eval.json"
+    res = run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
+               "--checked-only", "--ranker", str(path), "--rounds", "1", "--n-objects", "1",
+               "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(out.read_text())
+    assert set(summary["results"]) == {"map6+cc+rank", "heuristic+cc"}
+    assert summary["models"]["ranker"]["path"] == str(path.resolve())
+    info = [a["info"] for r in summary["results"]["map6+cc+rank"]["seeds"][0]["rounds"]
+            for a in r["attempts"]]
+    assert info and all(isinstance(i["rank_pick"], int) for i in info)
