@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench models clean
+.PHONY: demo test lint bench models ranker clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -48,6 +48,20 @@ models: $(STAMP)
 	# not exported into $(SHIPPED): this 4-DoF model plans worse on packed/test than the shipped
 	# packed/train one (BENCHMARKS.md, "The rebuilt models"); plan with it via --model-dir
 	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(MODELS_RUNS)/export/topdown_4dof "make models"
+
+# The ranking ensemble of `evaluate --ranker` (inference/ranker.py): the shipped 6-DoF planner's
+# checked candidates labelled by the simulator on pile/train's training split, packed and pile
+# scenes (about 40 minutes each on one core; resumable, one file per round), trained on the first
+# 320 rounds of each; rounds 320-400 are left for benchmarks/bench_ranker.py.
+RANKER_RUNS ?= runs/ranker
+RANK = $(BIN)/python -m inference.ranker
+
+ranker: $(STAMP)
+	$(RANK) collect --objects $(MODELS_OBJECTS) --scenario packed --rounds 0:400 \
+		--out $(RANKER_RUNS)/data
+	$(RANK) collect --objects $(MODELS_OBJECTS) --scenario pile --rounds 0:400 \
+		--out $(RANKER_RUNS)/data
+	$(RANK) train $(RANKER_RUNS)/data --rounds 0:320 --out $(RANKER_RUNS)/ranker.pt
 
 clean:
 	rm -rf $(VENV) out

@@ -70,6 +70,10 @@ def main() -> None:
     ok = data["success"]
     rows = {"check order": np.zeros(n, int),
             "ranker": first_choice(s, data["status"])}
+    from inference.ranker import FREE
+
+    free_first = s + np.where(data["status"] == FREE, 1e3, 0.0)
+    rows["ranker, free first"] = first_choice(free_first, data["status"])
     lp = data["log_prob"]
     for w in (0.1, 0.3, 1.0):
         rows[f"ranker + {w} log p"] = first_choice(s + w * (lp - lp.max(1, keepdims=True)),

@@ -36,7 +36,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["collect", "load_views", "train_ranker", "RankedCheckedPlanner", "RANK_SEED"]
+__all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
+           "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED"]
 
 #: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
 RANK_SEED = 1000
@@ -166,8 +167,8 @@ def load_views(folders, rounds: tuple[int, int] | None = None) -> dict[str, np.n
 
 
 def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = None,
-                 rounds: tuple[int, int] | None = None, members: int = 3, epochs: int = 40,
-                 batch_size: int = 256, patience: int = 8, seed: int = 0,
+                 rounds: tuple[int, int] | None = None, members: int = 5, epochs: int = 30,
+                 batch_size: int = 512, patience: int = 6, seed: int = 0,
                  progress: bool = True) -> dict[str, Any]:
     """Train the ranking ensemble r̂_c on collected views and save it to ``out``.
 
@@ -197,16 +198,37 @@ def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = Non
     out.parent.mkdir(parents=True, exist_ok=True)
     save_checkpoint(out, ensemble, ensemble.config, extra={
         "ranker": {k: v for k, v in summary.items() if k != "histories"},
+        "occupancy_digest": occupancy_digest(trained.occupancy),
         "data": [str(f) for f in ([folders] if isinstance(folders, str | Path) else folders)]})
     return summary
 
 
+def occupancy_digest(net) -> str:
+    """A short SHA-256 of an occupancy network's tensors: which network a ranker reads."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, t in sorted(net.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def load_ranker(path: str | Path):
-    """A ranking ensemble saved by :func:`train_ranker`."""
+    """A ranking ensemble saved by :func:`train_ranker`, with ``occupancy_digest`` (of the
+    network whose planes it reads; ``None`` when the file does not record it)."""
     from sbi_grasp.nets.checkpoint import load_checkpoint
 
-    ensemble, _, _ = load_checkpoint(path, kind="RatioEnsemble")
+    ensemble, _, extra = load_checkpoint(path, kind="RatioEnsemble")
+    ensemble.occupancy_digest = (extra or {}).get("occupancy_digest")
     return ensemble.eval()
+
+
+def shipped_ranker() -> Path:
+    """The ranking ensemble shipped with the package, for the shipped ``packed_6dof``."""
+    from inference.models_store import shipped_model_dir
+
+    return shipped_model_dir("packed_6dof") / "ranker.pt"
 
 
 class RankedCheckedPlanner:
@@ -228,6 +250,15 @@ class RankedCheckedPlanner:
     def __init__(self, check, ranker) -> None:
         if isinstance(ranker, str | os.PathLike):
             ranker = load_ranker(ranker)
+        expected = getattr(ranker, "occupancy_digest", None)
+        occupancy = getattr(getattr(check, "planner", None), "occupancy", None)
+        if occupancy is None:
+            raise ValueError("the ranker reorders a collision check over a planner built on a "
+                             "trained run (one with an occupancy network)")
+        if expected is not None and expected != occupancy_digest(occupancy):
+            raise ValueError("the ranker was trained on the planes of another occupancy network "
+                             "than this planner's: train one for this model (python -m "
+                             "inference.ranker collect/train --model-dir ...)")
         self.check, self.ranker = check, ranker
         self.name = f"{getattr(check, 'name', type(check).__name__)} + ranker"
         self.occupancy = getattr(check, "occupancy", None)
@@ -286,8 +317,8 @@ def main(argv=None) -> None:
     t.add_argument("data", nargs="+", help="collection folders")
     t.add_argument("--out", required=True, help="checkpoint written")
     t.add_argument("--rounds", default=None, help="first:last rounds used (default: all)")
-    t.add_argument("--members", type=int, default=3)
-    t.add_argument("--epochs", type=int, default=40)
+    t.add_argument("--members", type=int, default=5)
+    t.add_argument("--epochs", type=int, default=30)
     t.add_argument("--model-dir", default=None)
     args = ap.parse_args(argv)
 

@@ -604,11 +604,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 @click.option("--twin-density", type=click.FloatRange(min=50.0, max=5000.0), default=None,
               help="with --twin-check: density (kg/m³) that gives the twin's shapes their mass "
                    "(default: 500)")
-@click.option("--ranker", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              default=None,
+@click.option("--ranker", default=None,
               help="with --collision-check: also run the 6-DoF planners with their checked "
-                   "candidates reordered by this ranking ensemble (python -m inference.ranker "
-                   "train; rows P+cc+rank, and P+cc+rank+twin with --twin-check)")
+                   "candidates reordered by a ranking ensemble: 'shipped' (the one for the "
+                   "shipped packed_6dof) or a file of python -m inference.ranker train; rows "
+                   "P+cc+rank, and P+cc+rank+twin with --twin-check")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -657,8 +657,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         raise click.UsageError(f"--ranker reorders the planners {', '.join(_RANKED)}; none is "
                                "requested")
     if ranker is not None:
-        from inference.ranker import load_ranker
+        from inference.ranker import load_ranker, shipped_ranker
 
+        ranker = shipped_ranker() if ranker == "shipped" else Path(ranker)
+        if not ranker.is_file():
+            raise click.BadParameter(f"no ranker file {ranker}", param_hint="--ranker")
         try:
             load_ranker(ranker)
         except Exception as err:  # noqa: BLE001 - any unreadable file is the user's input

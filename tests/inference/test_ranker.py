@@ -110,6 +110,31 @@ def test_the_ranked_planner_puts_passed_candidates_first_by_score(collected):
     assert planner.last["chosen"] in ("free", "backed_off", "flagged")
 
 
+def test_a_ranker_of_another_occupancy_network_is_refused(collected, tmp_path):
+    from sbi_grasp.nets.checkpoint import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "r.pt"
+    train_ranker(collected / "data", path, members=1, epochs=1, progress=False)
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    assert load_ranker(path).occupancy_digest is not None
+    RankedCheckedPlanner(check, path)  # its own network: accepted
+    ens, cfg, extra = load_checkpoint(path, kind="RatioEnsemble")
+    other = tmp_path / "other.pt"
+    save_checkpoint(other, ens, cfg, extra={**extra, "occupancy_digest": "0" * 16})
+    with pytest.raises(ValueError, match="another occupancy network"):
+        RankedCheckedPlanner(check, other)
+
+
+def test_the_shipped_ranker_reads_the_shipped_model():
+    from inference.ranker import shipped_ranker
+
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    planner = RankedCheckedPlanner(check, shipped_ranker())
+    assert planner.ranker.occupancy_digest is not None
+
+
 def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("SBI_GRASP_OBJECTS", raising=False)
@@ -127,6 +152,8 @@ def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
     torch.save({"a": 1}, junk)
     res = run(["--planner", "map6", "--collision-check", "--ranker", str(junk)])
     assert res.exit_code == 2 and "is not a ranking ensemble" in res.output
+    res = run(["--planner", "map6", "--collision-check", "--ranker", str(tmp_path / "no.pt")])
+    assert res.exit_code == 2 and "no ranker file" in res.output
     out = tmp_path / "eval.json"
     res = run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
                "--checked-only", "--ranker", str(path), "--rounds", "1", "--n-objects", "1",
@@ -138,3 +165,21 @@ def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
     info = [a["info"] for r in summary["results"]["map6+cc+rank"]["seeds"][0]["rounds"]
             for a in r["attempts"]]
     assert info and all(isinstance(i["rank_pick"], int) for i in info)
+
+
+def test_the_rows_a_ranker_adds():
+    from sbi_grasp.cli import _evaluation_variants
+
+    def keys(*flags):
+        return [v.key for v in _evaluation_variants(("map6", "heuristic"), *flags)]
+
+    assert keys(True, False, False, True, True) == [
+        "map6", "map6+cc", "map6+cc+rank", "map6+cc+twin", "map6+cc+rank+twin", "heuristic",
+        "heuristic+cc"]
+    # the most checked rows: the ranker's (with and without the twin), else the twin's
+    assert keys(True, False, True, True, True) == ["map6+cc+rank", "map6+cc+rank+twin",
+                                                   "heuristic+cc"]
+    assert keys(True, False, True, True, False) == ["map6+cc+twin", "heuristic+cc"]
+    assert keys(True, False, True, False, True) == ["map6+cc+rank", "heuristic+cc"]
+    ranked = _evaluation_variants(("map6",), True, False, True, True, True)
+    assert [(v.rank, v.twin) for v in ranked] == [(True, False), (True, True)]
