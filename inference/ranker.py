@@ -143,15 +143,18 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     return out
 
 
-def load_views(folders, rounds: tuple[int, int] | None = None) -> dict[str, np.ndarray]:
+def load_views(folders, rounds=None) -> dict[str, np.ndarray]:
     """Every view of the round files under ``folders`` (``<scenario>/round<r>.npz``), stacked;
-    ``rounds`` keeps rounds ``first … last - 1`` only. Adds ``round`` and ``scenario`` per view.
+    ``rounds`` keeps rounds ``first … last - 1`` only (one ``(first, last)`` or a list of them).
+    Adds ``round`` and ``scenario`` per view.
     """
+    spans = None if rounds is None else (
+        [tuple(rounds)] if np.isscalar(rounds[0]) else [tuple(r) for r in rounds])
     parts: dict[str, list] = {k: [] for k in (*_KEYS, "round", "scenario")}
     for folder in [folders] if isinstance(folders, str | Path) else folders:
         for f in sorted(Path(folder).glob("*/round*.npz")):
             r = int(f.stem[5:])
-            if rounds is not None and not rounds[0] <= r < rounds[1]:
+            if spans is not None and not any(a <= r < b for a, b in spans):
                 continue
             with np.load(f, allow_pickle=False) as z:
                 if z["success"].ndim != 2:
@@ -167,7 +170,7 @@ def load_views(folders, rounds: tuple[int, int] | None = None) -> dict[str, np.n
 
 
 def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = None,
-                 rounds: tuple[int, int] | None = None, members: int = 5, epochs: int = 30,
+                 rounds=None, members: int = 5, epochs: int = 30,
                  batch_size: int = 512, patience: int = 6, seed: int = 0,
                  progress: bool = True) -> dict[str, Any]:
     """Train the ranking ensemble r̂_c on collected views and save it to ``out``.
@@ -316,7 +319,8 @@ def main(argv=None) -> None:
     t = sub.add_parser("train", help="train the ranking ensemble on collected views")
     t.add_argument("data", nargs="+", help="collection folders")
     t.add_argument("--out", required=True, help="checkpoint written")
-    t.add_argument("--rounds", default=None, help="first:last rounds used (default: all)")
+    t.add_argument("--rounds", default=None,
+                   help="first:last rounds used, several comma-separated (default: all)")
     t.add_argument("--members", type=int, default=5)
     t.add_argument("--epochs", type=int, default=30)
     t.add_argument("--model-dir", default=None)
@@ -325,11 +329,14 @@ def main(argv=None) -> None:
     def span(text):
         return None if text is None else tuple(int(x) for x in text.split(":"))
 
+    def spans(text):
+        return None if text is None else [span(part) for part in text.split(",")]
+
     if args.cmd == "collect":
         collect(args.out, objects=args.objects, scenario=args.scenario, rounds=span(args.rounds),
                 seed=args.seed, model_dir=args.model_dir)
     else:
-        s = train_ranker(args.data, args.out, model_dir=args.model_dir, rounds=span(args.rounds),
+        s = train_ranker(args.data, args.out, model_dir=args.model_dir, rounds=spans(args.rounds),
                          members=args.members, epochs=args.epochs)
         print(f"{s['views']} views, {s['candidates']} candidates ({s['success_rate']:.1%} "
               f"lift), trained in {s['seconds']:.0f} s; written to {args.out}")
