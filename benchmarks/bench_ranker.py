@@ -26,21 +26,22 @@ warnings.simplefilter("ignore")
 
 
 def scores(data: dict, ranker_path: Path, model_dir=None) -> np.ndarray:
+    """The ranker's log ratio of every collected candidate, as the planner computes it."""
     import torch
     from tqdm.auto import tqdm
 
     from inference.models_store import load_trained
-    from inference.posterior import GraspPosterior
-    from inference.ranker import load_ranker
+    from inference.planner import MapPlanner
+    from inference.ranker import RankedCheckedPlanner
+    from sbi_grasp.collision import CollisionCheckedPlanner
 
     torch.set_num_threads(2)
     trained = load_trained(model_dir, model="packed_6dof")
-    ranker = load_ranker(ranker_path)
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    ranked = RankedCheckedPlanner(check, ranker_path)
     out = np.zeros(data["success"].shape, np.float32)
     for i in tqdm(range(len(out)), desc="views", unit="view"):
-        post = GraspPosterior(data["points"][i], trained.occupancy, [ranker], model=trained.model)
-        with torch.no_grad():
-            out[i] = post.log_ratio(torch.as_tensor(data["grasps"][i])).numpy()
+        out[i] = ranked.scores(data["points"][i], data["grasps"][i])
     return out
 
 

@@ -49,16 +49,21 @@ class _PosteriorPlanner:
         self._encoded = (np.array(points, dtype=np.float32), post)
         return post
 
+    def encoded(self, points: np.ndarray) -> GraspPosterior:
+        """The posterior of the scene seen as ``points``: the one the last :meth:`posterior`
+        encoded when ``points`` are the same (its planes are not computed again), else a new
+        one."""
+        cloud = np.asarray(points, dtype=np.float32)
+        cached = getattr(self, "_encoded", None)
+        if cached is not None and np.array_equal(cached[0], cloud):
+            return cached[1]
+        return self.posterior(cloud)
+
     def occupancy_probability(self, points: np.ndarray, queries: np.ndarray) -> np.ndarray:
         """Occupancy probabilities ``(Q,)`` at ``queries: (Q, 3)`` (F_S) of the scene seen as
         ``points``: the query :class:`sbi_grasp.collision.CollisionCheckedPlanner` takes. The
         scene encoded by the last :meth:`posterior` is reused when ``points`` are the same."""
-        cloud = np.asarray(points, dtype=np.float32)
-        cached = getattr(self, "_encoded", None)
-        if cached is not None and np.array_equal(cached[0], cloud):
-            post = cached[1]
-        else:
-            post = self.posterior(cloud)
+        post = self.encoded(points)
         q = torch.as_tensor(np.asarray(queries), dtype=torch.float32, device=post.device)
         with torch.no_grad():
             out = [torch.sigmoid(post.context.occupancy_logits(chunk)) for chunk in q.split(65536)]

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from sbi_grasp.collision import carried_facts
+
 __all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
            "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED"]
 
@@ -239,7 +241,7 @@ class RankedCheckedPlanner:
 
     Args:
         check: a :class:`~sbi_grasp.collision.CollisionCheckedPlanner` over a planner built on
-            a trained run (its ``posterior`` encodes the view).
+            a trained run (:mod:`inference.planner`: its ``encoded`` view is reused).
         ranker: the ensemble of :func:`train_ranker` (or a path to it).
 
     The candidates the check passed (predicted free or backed off to a free pose) go first, by
@@ -268,22 +270,26 @@ class RankedCheckedPlanner:
         self.last: dict = {}
 
     def scores(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
-        """The ranker's log ratio of ``grasps (K, 7)`` in the view ``points``: ``(K,)``."""
+        """The ranker's log ratio of ``grasps (K, 7)`` in the view ``points``: ``(K,)``. The
+        planes the planner encoded for ``points`` are reused."""
         import torch
 
-        from inference.posterior import GraspPosterior
+        from inference.posterior import module_on_device
+        from sbi_grasp.nets.ratio import BoundRatios, RatioEnsemble
 
-        inner = self.check.planner
-        post = GraspPosterior(points, inner.occupancy, [self.ranker], model=inner.model,
-                              device=inner.device)
+        post = self.check.planner.encoded(points)
+        ranker = module_on_device(self.ranker, post.device)
+        if not isinstance(ranker, RatioEnsemble):
+            ranker = RatioEnsemble([ranker])
+        h = torch.as_tensor(np.asarray(grasps), dtype=torch.float32, device=post.device)
         with torch.no_grad():
-            return post.log_ratio(torch.as_tensor(grasps, dtype=torch.float32)).cpu().numpy()
+            bound = BoundRatios([ranker], post.planes)
+            return bound(h, torch.ones(len(h), device=post.device), validate=True).cpu().numpy()
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         grasps = np.asarray(self.check.plan(points, rng))
         facts = getattr(self.check, "last", {})
-        self.last = {k: v for k, v in facts.items()
-                     if (np.isscalar(v) or v is None) and not k.startswith("chosen")}
+        self.last = carried_facts(facts)
         if len(grasps) == 0:
             return grasps
         t0 = time.perf_counter()
@@ -293,10 +299,11 @@ class RankedCheckedPlanner:
         good = np.flatnonzero(passed)
         good = good[np.argsort(-score[good], kind="stable")]
         order = np.concatenate([good, np.flatnonzero(~passed)])
+        first = facts["order"][order[0]]  # the planner's index of the first choice
+        chosen = ("free" if not hits[first] else "backed_off" if np.isfinite(moved[first])
+                  else "flagged")
         self.last.update(rank_pick=int(order[0]), rank_seconds=time.perf_counter() - t0,
-                         chosen=str(np.array(["free", "backed_off", "flagged"])[
-                             0 if not hits[facts["order"][order[0]]] else
-                             1 if passed[order[0]] else 2]))
+                         chosen=chosen)
         return grasps[order]
 
     def close(self) -> None:

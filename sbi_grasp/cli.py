@@ -408,13 +408,12 @@ def _make_base_planner(name: str, model_dir: Path | None, model_dir_4dof: Path |
 
 #: The model folder option each planner reads (``None``: needs no model; a planner not listed
 #: reads ``--model-dir``).
-#: The planners a ranker (``evaluate --ranker``) can reorder: those of ``--model-dir``.
-_RANKED = ("map6", "map6-ref", "sample6", "best-uniform", "best-p0")
-
 _MODEL_OPTION = {"map6": "--model-dir", "map6-ref": "--model-dir", "sample6": "--model-dir",
                  "best-uniform": "--model-dir", "best-p0": "--model-dir",
                  "map6-topdown": "--model-dir-topdown", "map4": "--model-dir-4dof",
                  "heuristic": None, "oracle": None}
+#: The planners a ranker (``evaluate --ranker``) can reorder: those of ``--model-dir``.
+_RANKED = tuple(p for p, option in _MODEL_OPTION.items() if option == "--model-dir")
 
 
 class _ReachPerRound:
@@ -689,11 +688,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         import hashlib
 
         stamp["ranker"] = {"path": path(ranker),
-                           "sha256": hashlib.sha256(Path(ranker).read_bytes()).hexdigest()[:16]}
+                           "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16]}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, twin_density,
-                               None if ranker is None else str(Path(ranker).resolve()))
+                               oracle_from, backoff, twin_density, path(ranker))
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

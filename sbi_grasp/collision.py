@@ -213,6 +213,13 @@ def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
     return occupied.sum(-1) >= min_points
 
 
+def carried_facts(last: dict) -> dict:
+    """The scalar facts of a wrapped planner's ``last`` that a planner reordering its
+    candidates passes on: all but those about its first choice (``chosen*``), stale there."""
+    return {k: v for k, v in last.items()
+            if (np.isscalar(v) or v is None) and not k.startswith("chosen")}
+
+
 class CollisionCheckedPlanner:
     """Any planner with its candidates reordered: predicted-free first.
 

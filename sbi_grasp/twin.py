@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from sbi_grasp.collision import OccupancyQuery
+from sbi_grasp.collision import OccupancyQuery, carried_facts
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE
 
 __all__ = ["twin_scene", "TwinCheckedPlanner", "TWIN_DENSITY", "TWIN_VOXEL"]
@@ -158,10 +158,7 @@ class TwinCheckedPlanner:
         from sbi_grasp.sim.world import World
 
         grasps = np.asarray(self.planner.plan(points, rng))
-        inner = getattr(self.planner, "last", {})
-        # The wrapped planner's facts about its own first choice would be stale here.
-        self.last = {k: v for k, v in inner.items()
-                     if (np.isscalar(v) or v is None) and not k.startswith("chosen")}
+        self.last = carried_facts(getattr(self.planner, "last", {}))
         if len(grasps) == 0:
             return grasps
         t0 = time.perf_counter()
