@@ -3,9 +3,11 @@
 ``python -m inference.ranker collect`` labels every checked candidate of every view of its
 rounds (training objects); ``train`` fits the ranker on some rounds. This script scores the
 ranker on *other* rounds of the same collection (``--rounds``): for every view, the success of
-the first choice under the check's order, under the ranker's order (passed candidates by the
-ranker's log ratio, flagged ones after) and under the ranker plus the MAP's log density, paired
-by view, with a bootstrap over rounds; and how often some candidate works (the ceiling).
+the first choice under the check's order, under the ranker's log ratio alone (passed candidates
+by it, flagged ones after), under the planner's rule (the log ratio less the clearance term,
+:class:`inference.ranker.RankedCheckedPlanner`), and under a few alternatives (each clearance
+margin and weight of ``--grid``, the MAP's log density added), paired by view, with a bootstrap
+over rounds; and how often some candidate works (the ceiling).
 
     python benchmarks/bench_ranker.py runs/ranker/data --ranker runs/ranker/ranker.pt \\
         --rounds 400:1000
@@ -25,24 +27,31 @@ import numpy as np
 warnings.simplefilter("ignore")
 
 
-def scores(data: dict, ranker_path: Path, model_dir=None) -> np.ndarray:
-    """The ranker's log ratio of every collected candidate, as the planner computes it."""
+def scores(data: dict, ranker_path: Path, model_dir=None,
+           margins=()) -> tuple[np.ndarray, dict[float, np.ndarray]]:
+    """The ranker's log ratio of every collected candidate, as the planner computes it, and the
+    count of cloud points near each candidate's swept hand for the planner's margin and each of
+    ``margins``."""
     import torch
     from tqdm.auto import tqdm
 
     from inference.models_store import load_trained
     from inference.planner import MapPlanner
     from inference.ranker import RankedCheckedPlanner
-    from sbi_grasp.collision import CollisionCheckedPlanner
+    from sbi_grasp.collision import CollisionCheckedPlanner, cloud_counts
 
     torch.set_num_threads(2)
     trained = load_trained(model_dir, model="packed_6dof")
     check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
     ranked = RankedCheckedPlanner(check, ranker_path)
     out = np.zeros(data["success"].shape, np.float32)
+    margins = dict.fromkeys((ranked.clearance_margin, *margins))
+    near = {m: np.zeros(data["success"].shape, np.int64) for m in margins}
     for i in tqdm(range(len(out)), desc="views", unit="view"):
         out[i] = ranked.scores(data["points"][i], data["grasps"][i])
-    return out
+        for m in margins:
+            near[m][i] = cloud_counts(data["points"][i], data["grasps"][i], check.boxes, margin=m)
+    return out, near
 
 
 def first_choice(score: np.ndarray, status: np.ndarray) -> np.ndarray:
@@ -61,24 +70,31 @@ def main() -> None:
     ap.add_argument("--rounds", default="0:100000", help="first:last rounds scored")
     ap.add_argument("--model-dir", default=None)
     ap.add_argument("--resamples", type=int, default=2000)
+    ap.add_argument("--grid", action="store_true",
+                    help="also every clearance margin (0-20 mm) and weight (0.1-1) of a grid")
     args = ap.parse_args()
-    from inference.ranker import load_views
+    from inference.ranker import CLEARANCE_MARGIN, CLEARANCE_WEIGHT, FREE, load_views
 
     span = tuple(int(x) for x in args.rounds.split(":"))
     data = load_views(args.data, span)
-    s = scores(data, args.ranker, args.model_dir)
+    margins = (0.0, 0.0025, 0.005, 0.0075, 0.01, 0.02) if args.grid else ()
+    s, near = scores(data, args.ranker, args.model_dir, margins)
     n, k = data["success"].shape
     ok = data["success"]
+    rule = s - CLEARANCE_WEIGHT * np.log1p(near[CLEARANCE_MARGIN])
     rows = {"check order": np.zeros(n, int),
-            "ranker": first_choice(s, data["status"])}
-    from inference.ranker import FREE
-
-    free_first = s + np.where(data["status"] == FREE, 1e3, 0.0)
-    rows["ranker, free first"] = first_choice(free_first, data["status"])
+            "ranker alone": first_choice(s, data["status"]),
+            "planner's rule": first_choice(rule, data["status"])}
+    free_first = rule + np.where(data["status"] == FREE, 1e3, 0.0)
+    rows["rule, free first"] = first_choice(free_first, data["status"])
     lp = data["log_prob"]
     for w in (0.1, 0.3, 1.0):
-        rows[f"ranker + {w} log p"] = first_choice(s + w * (lp - lp.max(1, keepdims=True)),
-                                                   data["status"])
+        rows[f"rule + {w} log p"] = first_choice(rule + w * (lp - lp.max(1, keepdims=True)),
+                                                 data["status"])
+    for m in margins:
+        for w in (0.1, 0.2, 0.3, 0.5, 1.0):
+            rows[f"{1000 * m:g} mm, weight {w}"] = first_choice(s - w * np.log1p(near[m]),
+                                                                data["status"])
     keys = [f"{sc}/{r}" for sc, r in zip(data["scenario"], data["round"], strict=True)]
     groups = {g: np.flatnonzero(np.array(keys) == g) for g in dict.fromkeys(keys)}
     rng = np.random.default_rng(0)
@@ -97,10 +113,10 @@ def main() -> None:
             d = got - base
             boot = [100 * d[ix][m[ix]].mean() for ix in draws]
             lo, hi = np.quantile(boot, [0.025, 0.975])
-            print(f"  {name:18s} first choice lifts {100 * got[m].mean():5.1f} %, "
+            print(f"  {name:20s} first choice lifts {100 * got[m].mean():5.1f} %, "
                   f"{100 * d[m].mean():+5.1f} [{lo:+.1f}, {hi:+.1f}] against the check's order")
     # within-view discrimination: how often a lifting candidate outscores a failing one
-    for name, sc in (("ranker", s), ("MAP log density", lp)):
+    for name, sc in (("ranker", s), ("planner's rule", rule), ("MAP log density", lp)):
         auc = []
         for i in range(n):
             pos, neg = sc[i][ok[i]], sc[i][~ok[i]]

@@ -36,13 +36,17 @@ from typing import Any
 
 import numpy as np
 
-from sbi_grasp.collision import carried_facts
+from sbi_grasp.collision import carried_facts, cloud_counts
 
 __all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
-           "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED"]
+           "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED", "CLEARANCE_MARGIN",
+           "CLEARANCE_WEIGHT"]
 
 #: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
 RANK_SEED = 1000
+#: The clearance term of :class:`RankedCheckedPlanner`: how far (m) around the hand's swept boxes
+#: cloud points count as near, and the weight of ``log(1 + near)`` against the log ratio.
+CLEARANCE_MARGIN, CLEARANCE_WEIGHT = 0.005, 0.3
 #: Status of a checked candidate: predicted free, backed off to a free pose, still flagged.
 FREE, BACKED_OFF, FLAGGED = 0, 1, 2
 _KEYS = ("points", "grasps", "status", "success", "reason", "log_prob", "rank")
@@ -243,16 +247,31 @@ class RankedCheckedPlanner:
         check: a :class:`~sbi_grasp.collision.CollisionCheckedPlanner` over a planner built on
             a trained run (:mod:`inference.planner`: its ``encoded`` view is reused).
         ranker: the ensemble of :func:`train_ranker` (or a path to it).
+        clearance_margin, clearance_weight: the clearance term (below); ``clearance_weight=0``
+            orders by the log ratio alone.
 
     The candidates the check passed (predicted free or backed off to a free pose) go first, by
-    the ranker's log ratio, highest first; the flagged ones follow in the check's order.
+    ``log r̂_c(h, P) - clearance_weight · log(1 + near(h))``, highest first, where ``near`` counts
+    the cloud points within ``clearance_margin`` of the hand's swept boxes
+    (:func:`~sbi_grasp.collision.cloud_counts`); the flagged ones follow in the check's order.
+    The ranker reads occupancy planes of 7.5 mm voxels and cannot tell a hand that passes an
+    object by 2 mm from one that clears it by a centimetre; the cloud can. The two constants
+    were chosen on collected views of training objects (rounds 320–399) and confirmed on
+    others (rounds 400–699): BENCHMARKS.md, "The ranking round".
 
     Attributes:
         last: the check's scalars but those about its first choice, plus ``rank_pick`` (the
-            check's place of the first returned candidate) and ``rank_seconds``.
+            check's place of the first returned candidate), ``rank_near`` (the first choice's
+            ``near``) and ``rank_seconds``.
     """
 
-    def __init__(self, check, ranker) -> None:
+    def __init__(self, check, ranker, *, clearance_margin: float = CLEARANCE_MARGIN,
+                 clearance_weight: float = CLEARANCE_WEIGHT) -> None:
+        if not (np.isfinite(clearance_margin) and clearance_margin >= 0):
+            raise ValueError(f"clearance_margin must be a non-negative distance, got "
+                             f"{clearance_margin}")
+        if not (np.isfinite(clearance_weight) and clearance_weight >= 0):
+            raise ValueError(f"clearance_weight must be non-negative, got {clearance_weight}")
         if isinstance(ranker, str | os.PathLike):
             ranker = load_ranker(ranker)
         expected = getattr(ranker, "occupancy_digest", None)
@@ -265,9 +284,16 @@ class RankedCheckedPlanner:
                              "than this planner's: train one for this model (python -m "
                              "inference.ranker collect/train --model-dir ...)")
         self.check, self.ranker = check, ranker
+        self.clearance_margin, self.clearance_weight = float(clearance_margin), \
+            float(clearance_weight)
         self.name = f"{getattr(check, 'name', type(check).__name__)} + ranker"
         self.occupancy = getattr(check, "occupancy", None)
         self.last: dict = {}
+
+    def near(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
+        """Cloud points within ``clearance_margin`` of each grasp's swept boxes: ``(K,)``."""
+        return cloud_counts(points, grasps, getattr(self.check, "boxes", None),
+                            margin=self.clearance_margin)
 
     def scores(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
         """The ranker's log ratio of ``grasps (K, 7)`` in the view ``points``: ``(K,)``. The
@@ -295,14 +321,16 @@ class RankedCheckedPlanner:
         t0 = time.perf_counter()
         hits, moved = facts["collides"], facts["backoff"]
         passed = (~hits | np.isfinite(moved))[facts["order"]]
-        score = self.scores(points, grasps)
+        near = self.near(points, grasps)
+        score = self.scores(points, grasps) - self.clearance_weight * np.log1p(near)
         good = np.flatnonzero(passed)
         good = good[np.argsort(-score[good], kind="stable")]
         order = np.concatenate([good, np.flatnonzero(~passed)])
         first = facts["order"][order[0]]  # the planner's index of the first choice
         chosen = ("free" if not hits[first] else "backed_off" if np.isfinite(moved[first])
                   else "flagged")
-        self.last.update(rank_pick=int(order[0]), rank_seconds=time.perf_counter() - t0,
+        self.last.update(rank_pick=int(order[0]), rank_near=int(near[order[0]]),
+                         rank_seconds=time.perf_counter() - t0,
                          chosen=chosen)
         return grasps[order]
 

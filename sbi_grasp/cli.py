@@ -687,8 +687,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if ranker is not None:
         import hashlib
 
+        from inference.ranker import CLEARANCE_MARGIN, CLEARANCE_WEIGHT
+
         stamp["ranker"] = {"path": path(ranker),
-                           "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16]}
+                           "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16],
+                           "clearance_margin": CLEARANCE_MARGIN,
+                           "clearance_weight": CLEARANCE_WEIGHT}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker))

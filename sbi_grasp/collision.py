@@ -45,7 +45,7 @@ import numpy as np
 
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
 
-__all__ = ["hand_boxes", "cloud_collisions", "swept_points", "occupancy_collisions",
+__all__ = ["hand_boxes", "cloud_collisions", "cloud_counts", "swept_points", "occupancy_collisions",
            "backed_off", "CollisionCheckedPlanner", "OccupancyQuery"]
 
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
@@ -85,28 +85,48 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
     Returns:
         ``(N,)`` bool, True where a collision is predicted.
     """
+    if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
+        raise ValueError(f"min_points must be a positive int, got {min_points!r}")
+    inside, lowest = _swept_counts(points, grasps, boxes, pregrasp_distance, 0.0)
+    return (lowest < table_height) | (inside >= min_points)
+
+
+def cloud_counts(points: Any, grasps: Any, boxes: np.ndarray | None = None, *,
+                 pregrasp_distance: float = 0.05, margin: float = 0.0) -> np.ndarray:
+    """How many cloud points lie in each grasp's swept boxes grown by ``margin`` on every side.
+
+    With ``margin=0`` these are the points :func:`cloud_collisions` counts; a few millimetres
+    more count the points the hand passes close to, which the occupancy planes (a voxel is
+    7.5 mm wide) do not resolve. Returns ``(N,)`` ints.
+    """
+    if not (np.isfinite(margin) and margin >= 0):
+        raise ValueError(f"margin must be a non-negative distance, got {margin}")
+    return _swept_counts(points, grasps, boxes, pregrasp_distance, float(margin))[0]
+
+
+def _swept_counts(points: Any, grasps: Any, boxes: np.ndarray | None, pregrasp_distance: float,
+                  margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cloud points inside each grasp's swept (and grown) boxes, and the height of the lowest
+    corner of any of its swept boxes (not grown)."""
     P, h = _check_cloud_and_grasps(points, grasps)
     B = _check_boxes(boxes)
     if not pregrasp_distance >= 0:
         raise ValueError(f"pregrasp_distance must be non-negative, got {pregrasp_distance}")
-    if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
-        raise ValueError(f"min_points must be a positive int, got {min_points!r}")
     lo, hi = B[:, 0].copy(), B[:, 1]
     lo[:, 2] -= pregrasp_distance  # the swept boxes
     q = h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True)
     x, R = h[:, :3], quat_to_matrix(q)  # (N, 3), (N, 3, 3): columns = hand axes
-    # Table: the lowest corner of any swept box.
     corners = np.stack(np.meshgrid([0, 1], [0, 1], [0, 1], indexing="ij"), -1).reshape(-1, 3)
     pts = np.where(corners[None].astype(bool), hi[:, None], lo[:, None]).reshape(-1, 3)
     lowest = x[:, 2] + (pts @ R[:, 2, :].T).min(0)
-    hits = lowest < table_height
-    # Cloud: points inside a swept box, a chunk of grasps at a time.
-    step = max(1, _CHUNK // max(1, len(P)))
+    lo, hi = lo - margin, hi + margin
+    count = np.zeros(len(h), dtype=np.int64)
+    step = max(1, _CHUNK // max(1, len(P)))  # a chunk of grasps at a time
     for i in range(0, len(h), step):
         local = np.einsum("nji,nmj->nmi", R[i:i + step], P[None] - x[i:i + step, None])
         inside = ((local[:, :, None] >= lo) & (local[:, :, None] <= hi)).all(-1).any(-1)
-        hits[i:i + step] |= inside.sum(-1) >= min_points
-    return hits
+        count[i:i + step] = inside.sum(-1)
+    return count, lowest
 
 
 def backed_off(grasps: Any, distances: Any) -> np.ndarray:

@@ -104,10 +104,23 @@ def test_the_ranked_planner_puts_passed_candidates_first_by_score(collected):
     n = int(passed.sum())
     assert passed[place[:n]].all() and not passed[place[n:]].any()
     assert place[n:] == sorted(place[n:])  # flagged ones keep the check's order
-    s = planner.scores(points, out[:n])
+    near = planner.near(points, out[:n])
+    s = planner.scores(points, out[:n]) - planner.clearance_weight * np.log1p(near)
     assert (np.diff(s) <= 1e-5).all()
     assert planner.last["rank_pick"] == place[0]
+    assert planner.last["rank_near"] == near[0]
     assert planner.last["chosen"] in ("free", "backed_off", "flagged")
+    # weight 0: the log ratio alone; a weight that swamps it: the clearest passed candidate first
+    alone = RankedCheckedPlanner(check, trained.ratios[-1], clearance_weight=0.0)
+    a = alone.plan(points, np.random.default_rng(3))
+    assert (np.diff(alone.scores(points, a[:n])) <= 1e-5).all()
+    clear = RankedCheckedPlanner(check, trained.ratios[-1], clearance_weight=1e6)
+    c = clear.plan(points, np.random.default_rng(3))
+    assert clear.near(points, c[:1])[0] == near.min()
+    with pytest.raises(ValueError, match="clearance_margin"):
+        RankedCheckedPlanner(check, trained.ratios[-1], clearance_margin=-0.01)
+    with pytest.raises(ValueError, match="clearance_weight"):
+        RankedCheckedPlanner(check, trained.ratios[-1], clearance_weight=float("nan"))
 
 
 def test_a_ranker_of_another_occupancy_network_is_refused(collected, tmp_path):

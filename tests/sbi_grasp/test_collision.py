@@ -11,6 +11,7 @@ from sbi_grasp.collision import (
     CollisionCheckedPlanner,
     backed_off,
     cloud_collisions,
+    cloud_counts,
     hand_boxes,
     occupancy_collisions,
     swept_points,
@@ -83,6 +84,31 @@ def test_min_points_tolerates_stray_points(block_scene):
     assert not cloud_collisions(cloud, g[None])[0]
     assert not cloud_collisions(np.concatenate([cloud, stray]), g[None])[0]
     assert cloud_collisions(np.concatenate([cloud, stray]), g[None], min_points=1)[0]
+
+
+def test_cloud_counts_grow_with_the_margin(block_scene):
+    _, _, cloud = block_scene
+    boxes = hand_boxes()
+    g = _top_down(0.25, 0.25, TABLE_HEIGHT + 0.06)  # free air: no cloud point near the hand
+    # two points 3 mm beyond the hand's outermost faces along its closing axis (TCP frame)
+    local = np.array([[0.0, boxes[:, 1, 1].max() + 0.003, boxes[:, 1, 2].min() - 0.01],
+                      [0.0, boxes[:, 0, 1].min() - 0.003, boxes[:, 1, 2].min() - 0.01]])
+    from sbi_grasp.geometry import quat_to_matrix
+
+    R = quat_to_matrix(g[3:][None])[0]
+    near = local @ R.T + g[:3]
+    pts = np.concatenate([cloud, near])
+    assert cloud_counts(cloud, g[None], margin=0.005)[0] == 0
+    assert cloud_counts(pts, g[None])[0] == 0  # outside the boxes: the check's count
+    assert not cloud_collisions(pts, g[None], min_points=1)[0]
+    assert cloud_counts(pts, g[None], margin=0.002)[0] == 0
+    assert cloud_counts(pts, g[None], margin=0.005)[0] == 2
+    # on the block, the count is at least the check's and grows with the margin
+    on = _top_down(*CENTRE[:2], TABLE_HEIGHT + 0.05)[None]
+    c = [cloud_counts(cloud, on, margin=m)[0] for m in (0.0, 0.005, 0.02)]
+    assert c[0] <= c[1] <= c[2] and c[2] > c[0]
+    with pytest.raises(ValueError, match="margin"):
+        cloud_counts(cloud, on, margin=-0.001)
 
 
 class _Fixed:
