@@ -12,7 +12,11 @@ every variant's rounds, attempts, median planning time per attempt and outcomes.
 ``--against`` compares every variant with itself in a second run of the same seeds and rounds
 (e.g. other dynamics): the scenes and views are the same, so the rounds pair across the runs;
 ``--pair A=B`` also pairs row A of this run with row B of the second (a row of a new planner
-against the old one).
+against the old one). Several summaries on either side are pooled: a row's rounds are those of
+every file that has it (keyed by seed and round), so runs of other seeds add rounds:
+
+    python benchmarks/bench_eval_pairing.py runs/eval/seed0.json runs/eval/seed1.json \
+        --against runs/eval/base0.json runs/eval/base1.json --pair map6+cc+rank=heuristic+cc
 """
 
 from __future__ import annotations
@@ -38,21 +42,46 @@ def _unpaired(a, b, c, d, resamples=2000, seed=0):
     return np.quantile(100 * diff, [0.025, 0.975])
 
 
+def _pooled(paths):
+    """The first summary, and every row's results with the rounds of all files pooled."""
+    first, results = None, {}
+    for path in paths:
+        summary = json.loads(open(path).read())
+        first = first or summary
+        for key, row in summary["results"].items():
+            if key not in results:
+                results[key] = {**row, "seeds": list(row["seeds"])}
+                continue
+            seen = {s["seed"] for s in results[key]["seeds"]}
+            dup = seen & {s["seed"] for s in row["seeds"]}
+            if dup:
+                raise SystemExit(f"row {key!r}: seed {sorted(dup)} appears in two of {paths}")
+            results[key]["seeds"] += row["seeds"]
+            results[key]["rounds"] = results[key].get("rounds", 0) + row.get("rounds", 0)
+            results[key]["attempts"] = results[key].get("attempts", 0) + row.get("attempts", 0)
+            tally = dict(results[key].get("outcomes") or {})
+            for name, n in (row.get("outcomes") or {}).items():
+                tally[name] = tally.get(name, 0) + n
+            results[key]["outcomes"] = tally
+    return first, results
+
+
 def main() -> None:
-    from sbi_grasp.evaluation.stats import paired_ratio_difference
+    from sbi_grasp.evaluation.stats import paired_ratio_difference, ratio_interval
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("summary", help="the JSON written by sbi-grasp evaluate --out")
+    parser.add_argument("summary", nargs="+",
+                        help="the JSON written by sbi-grasp evaluate --out (several: pooled)")
     parser.add_argument("--reference", default=None,
                         help="the row to pair against (default: the run's first)")
-    parser.add_argument("--against", default=None,
-                        help="a second summary of the same seeds and rounds to pair with")
+    parser.add_argument("--against", default=None, nargs="+",
+                        help="a second summary of the same seeds and rounds to pair with "
+                             "(several: pooled)")
     parser.add_argument("--pair", action="append", default=[], metavar="MINE=THEIRS",
                         help="with --against: also pair row MINE with row THEIRS of the second "
                              "summary (e.g. map6+cc+twin=map6+cc); repeatable")
     args = parser.parse_args()
-    summary = json.loads(open(args.summary).read())
-    results = summary["results"]
+    summary, results = _pooled(args.summary)
     ref = args.reference or summary["reference"]
     if ref not in results:
         raise SystemExit(f"no row {ref!r} in {args.summary}; rows: {', '.join(results)}")
@@ -60,8 +89,16 @@ def main() -> None:
     def rounds(key):
         return {(s["seed"], r["round"]): r for s in results[key]["seeds"] for r in s["rounds"]}
 
+    print(f"{'variant':<16} {'rounds':>6} {'GSR % [95 %]':>20} {'DR % [95 %]':>20}")
+    for key in results:
+        a, b, ra, pa = _counts(list(rounds(key).values()))
+        g, r = (ratio_interval(a, b).scaled(100), ratio_interval(ra, pa).scaled(100))
+        print(f"{key:<16} {len(a):>6} {g.estimate:6.1f} [{g.low:5.1f}, {g.high:5.1f}] "
+              f"{r.estimate:6.1f} [{r.low:5.1f}, {r.high:5.1f}]")
+    print()
+
     if args.against is not None:
-        other = json.loads(open(args.against).read())["results"]
+        other = _pooled(args.against)[1]
         print(f"{'variant':<16} {'rate':<4} {'this − against':>15} {'paired 95 %':>17} "
               f"{'rounds':>6}")
         pairs = [(k, k) for k in results if k in other]

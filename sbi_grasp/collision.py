@@ -13,6 +13,10 @@ grasp ``h = (x, q)`` is predicted to collide when
   noise), or
 * a corner of a swept box lies below the table top (the table is a known plane).
 
+:func:`cloud_counts` counts those points with the boxes grown by a margin: how much of the cloud
+a hand that passes the check still passes close to (:class:`inference.ranker.RankedCheckedPlanner`
+weighs it against its ranker).
+
 What the camera did not see (the far side of objects, objects behind others) is not in the
 cloud. The occupancy network completes the shapes from the cloud (it is what p(o | h, P) reads),
 so :func:`occupancy_collisions` tests the swept volume against it too: the swept boxes are
