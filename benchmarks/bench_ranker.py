@@ -40,7 +40,7 @@ def scores(data: dict, ranker_path: Path, model_dir=None,
     from inference.ranker import RankedCheckedPlanner
     from sbi_grasp.collision import CollisionCheckedPlanner, cloud_counts
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(1)
     trained = load_trained(model_dir, model="packed_6dof")
     check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
     ranked = RankedCheckedPlanner(check, ranker_path)

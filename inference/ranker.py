@@ -62,7 +62,8 @@ def _save_round(path: Path, views: list[dict], meta: dict) -> None:
 
 def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             rounds: tuple[int, int] = (0, 100), seed: int = RANK_SEED, dynamics: str = "vgn",
-            model_dir: str | Path | None = None, progress: bool = True) -> Path:
+            allow_contact: bool = False, model_dir: str | Path | None = None,
+            progress: bool = True) -> Path:
     """Label every checked candidate of the views of rounds ``rounds[0] … rounds[1] - 1``.
 
     Args:
@@ -72,6 +73,9 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
         scenario: ``"packed"`` or ``"pile"``.
         rounds: first and last (excluded) round index of seed ``seed``.
         dynamics: the grasps' dynamics (``"vgn"``: the benchmark's contact parameters).
+        allow_contact: the contact rule of every execution: ``False`` (strict) fails a hand that
+            touches anything on its approach, ``True`` closes it anyway (VGN's clutter-removal
+            rule). A folder holds one rule; :func:`load_views` refuses a mix.
         model_dir: the 6-DoF planner's model (``None``: the shipped ``packed_6dof``).
 
     Each file holds per view the cloud ``points (V, N, 3)``, the checked candidates as
@@ -100,7 +104,7 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     if not 0 <= first < last:
         raise ValueError(f"rounds must be (first, last) with 0 <= first < last, got {rounds}")
     config = ClutterConfig(objects=str(objects), split="train", scenario=scenario,
-                           dynamics=dynamics, rounds=last)
+                           dynamics=dynamics, rounds=last, allow_contact=bool(allow_contact))
     objs = object_set(config.objects, split="train")
     out = Path(out_dir) / scenario
     out.mkdir(parents=True, exist_ok=True)
@@ -111,7 +115,7 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     todo = [r for r in range(first, last) if not (out / f"round{r:05d}.npz").exists()]
     meta = {"objects": str(objects), "split": "train", "scenario": scenario, "seed": seed,
             "dynamics": dynamics, "model_dir": None if model_dir is None else str(model_dir),
-            "contact": "strict"}
+            "contact": _contact_name(allow_contact)}
     with World() as world:
         for r in tqdm(todo, desc=f"collect {scenario}", unit="round", disable=not progress):
             views: list[dict] = []
@@ -136,10 +140,10 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
                     state["sim"] = GraspSimulator(world)
                 sim, dyn = state["sim"], scene.grasp_dynamics(config.dynamics)
                 o = sim.execute(current["grasps"].astype(float), scene.object_ids,
-                                allow_contact=False, **dyn)
+                                allow_contact=config.allow_contact, **dyn)
                 views.append({**current, "success": o.success.astype(bool),
                               "reason": o.reason.astype(np.int8)})
-                return _execute_in_place(sim, scene, grasp, dyn, False)
+                return _execute_in_place(sim, scene, grasp, dyn, config.allow_contact)
 
             t0 = time.perf_counter()
             run_round(world, FunctionPlanner("collect", plan), objs, RoundStreams(seed, r),
@@ -149,20 +153,32 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     return out
 
 
+def _contact_name(allow_contact: bool) -> str:
+    return "allow-contact" if allow_contact else "strict"
+
+
 def load_views(folders, rounds=None) -> dict[str, np.ndarray]:
     """Every view of the round files under ``folders`` (``<scenario>/round<r>.npz``), stacked;
     ``rounds`` keeps rounds ``first … last - 1`` only (one ``(first, last)`` or a list of them).
-    Adds ``round`` and ``scenario`` per view.
+    Adds ``round`` and ``scenario`` per view, and ``contact``, the one contact rule of all the
+    files' labels (a mix is refused).
     """
     spans = None if rounds is None else (
         [tuple(rounds)] if np.isscalar(rounds[0]) else [tuple(r) for r in rounds])
     parts: dict[str, list] = {k: [] for k in (*_KEYS, "round", "scenario")}
+    contact: set[str] = set()
     for folder in [folders] if isinstance(folders, str | Path) else folders:
         for f in sorted(Path(folder).glob("*/round*.npz")):
             r = int(f.stem[5:])
             if spans is not None and not any(a <= r < b for a, b in spans):
                 continue
             with np.load(f, allow_pickle=False) as z:
+                rule = json.loads(str(z["meta"])).get("contact", "strict")
+                contact.add(rule)
+                if len(contact) > 1:
+                    raise ValueError(f"{f} was labelled under the {rule!r} contact rule, other "
+                                     f"files under {sorted(contact - {rule})}: collect one rule "
+                                     "per folder and train on one")
                 if z["success"].ndim != 2:
                     continue  # a round with no view
                 n = len(z["success"])
@@ -172,7 +188,7 @@ def load_views(folders, rounds=None) -> dict[str, np.ndarray]:
                 parts["scenario"].append(np.full(n, f.parent.name))
     if not parts["success"]:
         raise ValueError(f"no labelled views under {folders}")
-    return {k: np.concatenate(v) for k, v in parts.items()}
+    return {**{k: np.concatenate(v) for k, v in parts.items()}, "contact": contact.pop()}
 
 
 def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = None,
@@ -200,7 +216,7 @@ def train_ranker(folders, out: str | Path, *, model_dir: str | Path | None = Non
         torch.as_tensor(data["grasps"]), torch.as_tensor(data["success"]), n_members=members,
         seed=seed, progress=progress, epochs=epochs, batch_size=batch_size, patience=patience)
     summary = {"views": int(len(data["success"])), "candidates": int(data["success"].size),
-               "success_rate": float(data["success"].mean()),
+               "success_rate": float(data["success"].mean()), "contact": data["contact"],
                "seconds": time.perf_counter() - t0, "members": members,
                "histories": getattr(ensemble, "training_histories", None)}
     out = Path(out)
@@ -349,6 +365,8 @@ def main(argv=None) -> None:
     c.add_argument("--scenario", choices=("packed", "pile"), default="packed")
     c.add_argument("--rounds", default="0:100", help="first:last (last excluded)")
     c.add_argument("--seed", type=int, default=RANK_SEED)
+    c.add_argument("--allow-contact", action="store_true",
+                   help="label under VGN's contact rule (a touching approach still closes)")
     c.add_argument("--model-dir", default=None)
     c.add_argument("--out", required=True)
     t = sub.add_parser("train", help="train the ranking ensemble on collected views")
@@ -369,7 +387,7 @@ def main(argv=None) -> None:
 
     if args.cmd == "collect":
         collect(args.out, objects=args.objects, scenario=args.scenario, rounds=span(args.rounds),
-                seed=args.seed, model_dir=args.model_dir)
+                seed=args.seed, allow_contact=args.allow_contact, model_dir=args.model_dir)
     else:
         s = train_ranker(args.data, args.out, model_dir=args.model_dir, rounds=spans(args.rounds),
                          members=args.members, epochs=args.epochs)

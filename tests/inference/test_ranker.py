@@ -58,6 +58,21 @@ def test_collect_labels_every_checked_candidate_and_resumes(collected):
         collect(collected / "data", objects="pybullet_random", rounds=(3, 3))
 
 
+def test_views_of_two_contact_rules_are_not_mixed(collected, tmp_path):
+    src = collected / "data" / "packed" / "round00000.npz"
+    assert load_views(collected / "data")["contact"] == "strict"
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "meta"}
+        meta = json.loads(str(z["meta"]))
+    other = tmp_path / "contact" / "packed"
+    other.mkdir(parents=True)
+    np.savez(other / "round00001.npz", meta=json.dumps({**meta, "contact": "allow-contact"}),
+             **arrays)
+    assert load_views(tmp_path / "contact")["contact"] == "allow-contact"
+    with pytest.raises(ValueError, match="contact rule"):
+        load_views([collected / "data", tmp_path / "contact"])
+
+
 def test_the_ranker_learns_an_order_within_views(collected, tmp_path):
     """Trained on labels that depend on the grasp alone (its height above the view's median
     candidate), the ranker must order held-in candidates by them: a within-view AUC of 0.5 is
