@@ -450,9 +450,11 @@ class _VariantPlanners:
     """Builds the planner of an evaluation row (picklable, for worker processes)."""
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                 oracle_from=None, backoff=None, twin_density=None, ranker=None) -> None:
+                 oracle_from=None, backoff=None, twin_density=None, ranker=None,
+                 ranker_clearance=None) -> None:
         self.model_dir = model_dir
         self.ranker = ranker
+        self.ranker_clearance = ranker_clearance
         self.twin_density = twin_density
         self.backoff = backoff
         self.model_dir_4dof = model_dir_4dof
@@ -471,9 +473,11 @@ class _VariantPlanners:
             planner = CollisionCheckedPlanner(
                 planner, backoff=BACKOFF if self.backoff is None else self.backoff)
         if variant.rank:
-            from inference.ranker import RankedCheckedPlanner
+            from inference.ranker import CLEARANCE_WEIGHT, RankedCheckedPlanner
 
-            planner = RankedCheckedPlanner(planner, self.ranker)
+            planner = RankedCheckedPlanner(
+                planner, self.ranker, clearance_weight=CLEARANCE_WEIGHT
+                if self.ranker_clearance is None else self.ranker_clearance)
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
@@ -608,6 +612,10 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "candidates reordered by a ranking ensemble: 'shipped' (the one for the "
                    "shipped packed_6dof) or a file of python -m inference.ranker train; rows "
                    "P+cc+rank, and P+cc+rank+twin with --twin-check")
+@click.option("--ranker-clearance", type=click.FloatRange(min=0.0, max=10.0), default=None,
+              help="with --ranker: weight of the clearance term, log(1 + cloud points within "
+                   "5 mm of the swept hand), against the ranker's log ratio (default 0.3; 0 "
+                   "orders by the ranker alone)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -622,8 +630,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
 def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, scenario, dynamics,
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
-             collision_check, checked_only, twin_check, twin_density, ranker, backoff, workers,
-             out, per_object) -> None:
+             collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
+             backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -650,6 +658,8 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                                "given")
     if twin_density is not None and not twin_check:
         raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
+    if ranker_clearance is not None and ranker is None:
+        raise click.UsageError("--ranker-clearance weighs a term of --ranker, which is not given")
     if ranker is not None and not collision_check:
         raise click.UsageError("--ranker is an option of --collision-check, which is not given")
     if ranker is not None and not set(planners) & set(_RANKED):
@@ -692,10 +702,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["ranker"] = {"path": path(ranker),
                            "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16],
                            "clearance_margin": CLEARANCE_MARGIN,
-                           "clearance_weight": CLEARANCE_WEIGHT}
+                           "clearance_weight": (CLEARANCE_WEIGHT if ranker_clearance is None
+                                                else ranker_clearance)}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, twin_density, path(ranker))
+                               oracle_from, backoff, twin_density, path(ranker), ranker_clearance)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

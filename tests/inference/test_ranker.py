@@ -182,6 +182,8 @@ def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
     assert res.exit_code == 2 and "is not a ranking ensemble" in res.output
     res = run(["--planner", "map6", "--collision-check", "--ranker", str(tmp_path / "no.pt")])
     assert res.exit_code == 2 and "no ranker file" in res.output
+    res = run(["--planner", "map6", "--collision-check", "--ranker-clearance", "0"])
+    assert res.exit_code == 2 and "--ranker-clearance weighs a term of --ranker" in res.output
     out = tmp_path / "eval.json"
     res = run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
                "--checked-only", "--ranker", str(path), "--rounds", "1", "--n-objects", "1",
@@ -190,6 +192,7 @@ def test_evaluate_ranker_rows_and_refusals(collected, tmp_path, monkeypatch):
     summary = json.loads(out.read_text())
     assert set(summary["results"]) == {"map6+cc+rank", "heuristic+cc"}
     assert summary["models"]["ranker"]["path"] == str(path.resolve())
+    assert summary["models"]["ranker"]["clearance_weight"] == 0.3
     info = [a["info"] for r in summary["results"]["map6+cc+rank"]["seeds"][0]["rounds"]
             for a in r["attempts"]]
     assert info and all(isinstance(i["rank_pick"], int) for i in info)
