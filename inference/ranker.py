@@ -157,7 +157,7 @@ def _contact_name(allow_contact: bool) -> str:
     return "allow-contact" if allow_contact else "strict"
 
 
-def load_views(folders, rounds=None) -> dict[str, np.ndarray]:
+def load_views(folders, rounds=None) -> dict[str, Any]:
     """Every view of the round files under ``folders`` (``<scenario>/round<r>.npz``), stacked;
     ``rounds`` keeps rounds ``first … last - 1`` only (one ``(first, last)`` or a list of them).
     Adds ``round`` and ``scenario`` per view, and ``contact``, the one contact rule of all the
@@ -273,7 +273,7 @@ class RankedCheckedPlanner:
     The ranker reads occupancy planes of 7.5 mm voxels and cannot tell a hand that passes an
     object by 2 mm from one that clears it by a centimetre; the cloud can. The two constants
     were chosen on collected views of training objects (rounds 320–399) and confirmed on
-    others (rounds 400–699): BENCHMARKS.md, "The ranking round".
+    others (rounds 400–699): BENCHMARKS.md, "The clearance term".
 
     Attributes:
         last: the check's scalars but those about its first choice, plus ``rank_pick`` (the
