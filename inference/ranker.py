@@ -115,7 +115,7 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     todo = [r for r in range(first, last) if not (out / f"round{r:05d}.npz").exists()]
     meta = {"objects": str(objects), "split": "train", "scenario": scenario, "seed": seed,
             "dynamics": dynamics, "model_dir": None if model_dir is None else str(model_dir),
-            "contact": _contact_name(allow_contact)}
+            "contact": "allow-contact" if allow_contact else "strict"}
     with World() as world:
         for r in tqdm(todo, desc=f"collect {scenario}", unit="round", disable=not progress):
             views: list[dict] = []
@@ -151,10 +151,6 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             _save_round(out / f"round{r:05d}.npz", views,
                         {**meta, "round": r, "seconds": time.perf_counter() - t0})
     return out
-
-
-def _contact_name(allow_contact: bool) -> str:
-    return "allow-contact" if allow_contact else "strict"
 
 
 def load_views(folders, rounds=None) -> dict[str, Any]:

@@ -473,11 +473,10 @@ class _VariantPlanners:
             planner = CollisionCheckedPlanner(
                 planner, backoff=BACKOFF if self.backoff is None else self.backoff)
         if variant.rank:
-            from inference.ranker import CLEARANCE_WEIGHT, RankedCheckedPlanner
+            from inference.ranker import RankedCheckedPlanner
 
-            planner = RankedCheckedPlanner(
-                planner, self.ranker, clearance_weight=CLEARANCE_WEIGHT
-                if self.ranker_clearance is None else self.ranker_clearance)
+            planner = RankedCheckedPlanner(planner, self.ranker,
+                                           clearance_weight=self.ranker_clearance)
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
@@ -666,9 +665,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         raise click.UsageError(f"--ranker reorders the planners {', '.join(_RANKED)}; none is "
                                "requested")
     if ranker is not None:
-        from inference.ranker import load_ranker, shipped_ranker
+        from inference.ranker import CLEARANCE_WEIGHT, load_ranker, shipped_ranker
 
         ranker = shipped_ranker() if ranker == "shipped" else Path(ranker)
+        ranker_clearance = CLEARANCE_WEIGHT if ranker_clearance is None else ranker_clearance
         if not ranker.is_file():
             raise click.BadParameter(f"no ranker file {ranker}", param_hint="--ranker")
         try:
@@ -697,13 +697,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if ranker is not None:
         import hashlib
 
-        from inference.ranker import CLEARANCE_MARGIN, CLEARANCE_WEIGHT
+        from inference.ranker import CLEARANCE_MARGIN
 
         stamp["ranker"] = {"path": path(ranker),
                            "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16],
                            "clearance_margin": CLEARANCE_MARGIN,
-                           "clearance_weight": (CLEARANCE_WEIGHT if ranker_clearance is None
-                                                else ranker_clearance)}
+                           "clearance_weight": ranker_clearance}
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker), ranker_clearance)

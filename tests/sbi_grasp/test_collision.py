@@ -16,7 +16,7 @@ from sbi_grasp.collision import (
     occupancy_collisions,
     swept_points,
 )
-from sbi_grasp.geometry import TABLE_HEIGHT, TOP_DOWN
+from sbi_grasp.geometry import TABLE_HEIGHT, TOP_DOWN, quat_to_matrix
 from sbi_grasp.perception import occupancy_labels, point_cloud
 from sbi_grasp.sim.camera import CameraIntrinsics, look_at, render_depth
 from sbi_grasp.sim.gripper import REASONS, GraspSimulator
@@ -93,8 +93,6 @@ def test_cloud_counts_grow_with_the_margin(block_scene):
     # two points 3 mm beyond the hand's outermost faces along its closing axis (TCP frame)
     local = np.array([[0.0, boxes[:, 1, 1].max() + 0.003, boxes[:, 1, 2].min() - 0.01],
                       [0.0, boxes[:, 0, 1].min() - 0.003, boxes[:, 1, 2].min() - 0.01]])
-    from sbi_grasp.geometry import quat_to_matrix
-
     R = quat_to_matrix(g[3:][None])[0]
     near = local @ R.T + g[:3]
     pts = np.concatenate([cloud, near])
