@@ -12,6 +12,9 @@ over rounds; and how often some candidate works (the ceiling).
     python benchmarks/bench_ranker.py runs/ranker/data --ranker runs/ranker/ranker.pt \\
         --rounds 400:1000
 
+``--against OTHER`` scores a second ranker on the same views and prints its rows beside the
+first one's and the paired difference of the two planner's rules (other − first).
+
 It is a screen on training objects' scenes under the collection's rules; the benchmark is a
 whole ``sbi-grasp evaluate --ranker`` run on unseen objects.
 """
@@ -70,6 +73,8 @@ def main() -> None:
     ap.add_argument("--rounds", default="0:100000", help="first:last rounds scored")
     ap.add_argument("--model-dir", default=None)
     ap.add_argument("--resamples", type=int, default=2000)
+    ap.add_argument("--against", type=Path, default=None,
+                    help="a second ranker scored on the same views, paired against --ranker")
     ap.add_argument("--grid", action="store_true",
                     help="also every clearance margin (0-20 mm) and weight (0.1-1) of a grid")
     args = ap.parse_args()
@@ -91,6 +96,11 @@ def main() -> None:
     for w in (0.1, 0.3, 1.0):
         rows[f"rule + {w} log p"] = first_choice(rule + w * (lp - lp.max(1, keepdims=True)),
                                                  data["status"])
+    if args.against is not None:
+        s_b = scores(data, args.against, args.model_dir)[0]
+        rows["other: ranker alone"] = first_choice(s_b, data["status"])
+        rows["other: rule"] = first_choice(
+            s_b - CLEARANCE_WEIGHT * np.log1p(near[CLEARANCE_MARGIN]), data["status"])
     for m in margins:
         for w in (0.1, 0.2, 0.3, 0.5, 1.0):
             rows[f"{1000 * m:g} mm, weight {w}"] = first_choice(s - w * np.log1p(near[m]),
@@ -115,6 +125,13 @@ def main() -> None:
             lo, hi = np.quantile(boot, [0.025, 0.975])
             print(f"  {name:20s} first choice lifts {100 * got[m].mean():5.1f} %, "
                   f"{100 * d[m].mean():+5.1f} [{lo:+.1f}, {hi:+.1f}] against the check's order")
+        if args.against is not None:
+            d = (ok[np.arange(n), rows["other: rule"]].astype(float)
+                 - ok[np.arange(n), rows["planner's rule"]])
+            boot = [100 * d[ix][m[ix]].mean() for ix in draws]
+            lo, hi = np.quantile(boot, [0.025, 0.975])
+            print(f"  {args.against.name} − {args.ranker.name}, the planner's rule: "
+                  f"{100 * d[m].mean():+.1f} [{lo:+.1f}, {hi:+.1f}] (paired by view)")
     # within-view discrimination: how often a lifting candidate outscores a failing one
     for name, sc in (("ranker", s), ("planner's rule", rule), ("MAP log density", lp)):
         auc = []
