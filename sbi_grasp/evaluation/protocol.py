@@ -157,6 +157,9 @@ class AttemptRecord:
         lifted: name of the object lifted, ``None`` if none.
         plan_seconds: wall-clock time of the planner.
         info: what the planner reports about the attempt (e.g. the oracle's trials).
+        aimed: name of the object the grasp was aimed at (the one whose collision shape holds
+            or lies nearest its TCP when it was executed, :meth:`Scene.nearest_object`),
+            ``None`` without a grasp (and in records written before it was kept).
     """
 
     camera_pose: list[float]
@@ -166,6 +169,7 @@ class AttemptRecord:
     lifted: str | None
     plan_seconds: float
     info: dict[str, Any] = field(default_factory=dict)
+    aimed: str | None = None
 
     @property
     def success(self) -> bool:
@@ -357,6 +361,8 @@ def run_round(world, planner: Planner, objects, streams: RoundStreams | np.rando
             break
         info = _planner_info(planner)
         grasp = np.asarray(grasps[0], float)
+        aimed = scene.nearest_object(grasp[:3])
+        aimed = None if aimed is None else scene.specs[aimed].name
         success, reason, body = execute(scene, grasp)
         lifted = scene.specs[body].name if success and body in scene.specs else None
         if success:  # the lifted object leaves before the rest settles under gravity
@@ -365,7 +371,7 @@ def run_round(world, planner: Planner, objects, streams: RoundStreams | np.rando
         record.attempts.append(AttemptRecord(
             camera_pose=camera_pose, grasp=[float(v) for v in grasp],
             outcome="success" if success else "failure", reason=str(reason), lifted=lifted,
-            plan_seconds=seconds, info=info))
+            plan_seconds=seconds, info=info, aimed=aimed))
         if success:
             consecutive = 0
         else:

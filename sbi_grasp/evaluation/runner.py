@@ -241,13 +241,17 @@ def per_object_removal(rounds: Sequence[dict[str, Any]], *, level: float = 0.95
 
     A round's ``objects`` lists the placed objects (a name twice if it was placed twice); an
     object is removed when a successful attempt lifted it. Rates are in percent with the exact
-    binomial interval over the placements. Rounds recorded without ``objects`` give no
+    binomial interval over the placements. ``failures`` counts, by reason, the failed attempts
+    aimed at the object (an attempt's ``aimed``); ``unaimed_failures`` those recorded without
+    an aim (written before it was kept; a planner's error has no grasp and counts in
+    neither). Rounds recorded without ``objects`` give no
     per-object figures: the result says how many, and ``objects`` is ``None``.
 
     Returns:
-        ``{"rounds", "objects": {name: {"placed", "removed", "rate"}}, "never_removed"}``
-        (objects sorted by name, ``never_removed`` the names placed but never removed), or
-        ``{"rounds", "objects": None, "never_removed": None, "unavailable"}``.
+        ``{"rounds", "objects": {name: {"placed", "removed", "rate", "failures"}},
+        "never_removed", "unaimed_failures"}`` (objects sorted by name, ``never_removed`` the
+        names placed but never removed), or ``{"rounds", "objects": None, "never_removed":
+        None, "unavailable"}``.
 
     Raises:
         ValueError: a round says an object was lifted more often than it was placed.
@@ -259,7 +263,16 @@ def per_object_removal(rounds: Sequence[dict[str, Any]], *, level: float = 0.95
                                "placed objects' names; rerun them with --out to a new file"}
     placed: Counter[str] = Counter()
     removed: Counter[str] = Counter()
+    failures: dict[str, Counter[str]] = {}
+    unaimed = 0
     for d in rounds:
+        for a in d["attempts"]:
+            if a["outcome"] == "success" or a.get("grasp") is None:
+                continue
+            if a.get("aimed") is None:
+                unaimed += 1
+            else:
+                failures.setdefault(str(a["aimed"]), Counter())[str(a["reason"])] += 1
         here = Counter(str(o) for o in d["objects"])
         lifted = Counter(str(a["lifted"]) for a in d["attempts"]
                          if a["outcome"] == "success" and a.get("lifted") is not None)
@@ -272,10 +285,12 @@ def per_object_removal(rounds: Sequence[dict[str, Any]], *, level: float = 0.95
         removed.update(lifted)
     objects = {name: {"placed": placed[name], "removed": removed[name],
                       "rate": binomial_interval(removed[name], placed[name], level=level)
-                      .scaled(100).to_dict()}
+                      .scaled(100).to_dict(),
+                      "failures": dict(sorted(failures.get(name, Counter()).items()))}
                for name in sorted(placed)}
     return {"rounds": len(rounds), "objects": objects,
-            "never_removed": [n for n, o in objects.items() if o["removed"] == 0]}
+            "never_removed": [n for n, o in objects.items() if o["removed"] == 0],
+            "unaimed_failures": unaimed}
 
 
 def summarize(variants: Sequence[Variant], config: ClutterConfig, seeds: Sequence[int],
@@ -413,6 +428,15 @@ def format_per_object(summary: dict[str, Any]) -> list[str]:
             never = ", ".join(t["never_removed"]) or "none"
             lines.append(f"never removed by {key} ({len(t['never_removed'])} of "
                          f"{len(t['objects'])}): {never}")
+    for key, objects in named.items():
+        worst = sorted(((sum(o.get("failures", {}).values()), n) for n, o in objects.items()),
+                       key=lambda c: (-c[0], c[1]))
+        worst = [(c, n) for c, n in worst if c > 0][:5]
+        if worst:
+            total = sum(sum(o.get("failures", {}).values()) for o in objects.values())
+            lines.append(f"failures aimed at, {key} (the most of {total}): " + "; ".join(
+                f"{n} {c} ({', '.join(f'{r} {k}' for r, k in objects[n]['failures'].items())})"
+                for c, n in worst))
     return lines
 
 

@@ -321,6 +321,27 @@ class Scene:
         return np.stack([_link_pose(self.world, b, self.specs[b]) for b in self.object_ids]
                         ) if self.object_ids else np.zeros((0, 7))
 
+    def nearest_object(self, point) -> int | None:
+        """The body whose collision shape holds ``point`` (F_S) or lies nearest it; ``None``
+        when no object is left.
+
+        Per convex piece the point's largest signed distance from the piece's face planes
+        (negative inside, its depth; outside a lower bound of the distance), the smallest over
+        the pieces and then over the bodies: for a grasp's TCP, the object it is aimed at.
+        """
+        x = np.asarray(point, dtype=float).reshape(3)
+        best, best_d = None, np.inf
+        for body in self.object_ids:
+            pose = _link_pose(self.world, body, self.specs[body])
+            T = pose_matrix(pose[:3], pose[3:])
+            local = T[:3, :3].T @ (x - T[:3, 3])
+            d = min(float(np.max(np.einsum("fj,fj->f", local - part.triangles[:, 0],
+                                           part.face_normals)))
+                    for part in self.specs[body].load_collision_parts())
+            if d < best_d:
+                best, best_d = body, d
+        return best
+
     def posed_parts(self) -> list[list[trimesh.Trimesh]]:
         """Convex collision pieces of each object in F_S at its current pose."""
         out = []

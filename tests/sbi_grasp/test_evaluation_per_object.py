@@ -66,8 +66,24 @@ def test_per_object_counts_follow_the_executed_grasps(tmp_path):
     assert air["per_object"]["never_removed"] == sorted({n for o in placed_h for n in o})
     assert all(o["removed"] == 0 for o in air["per_object"]["objects"].values())
 
+    # every executed grasp names the object it was aimed at, one of its round's objects; a
+    # lifted object is the one aimed at; the failures aimed at the objects add up
+    for key in ("heuristic", "air"):
+        for d in _rounds(s, key):
+            for a in d["attempts"]:
+                assert a["aimed"] in d["objects"]
+                if a["outcome"] == "success":
+                    assert a["aimed"] == a["lifted"]
+        failed = sum(a["outcome"] != "success" for d in _rounds(s, key) for a in d["attempts"])
+        po_k = s["results"][key]["per_object"]
+        assert po_k["unaimed_failures"] == 0
+        assert sum(sum(o["failures"].values()) for o in po_k["objects"].values()) == failed
+    assert sum(sum(o["failures"].values()) for o in air["per_object"]["objects"].values()) \
+        == air["attempts"] > 0
+
     text = "\n".join(format_per_object(s))
     assert "never removed by air (" in text
+    assert "failures aimed at, air (the most of " in text
     for name in po["objects"]:
         assert name in text
     # the summary file holds the same per-object figures
@@ -120,6 +136,14 @@ def test_rounds_without_names_are_reported_and_bad_records_refused():
     ok = per_object_removal([_record(["a", "a"], ["a", "a"]), _record(["a", "b"], [None])])
     assert ok["objects"]["a"]["placed"] == 3 and ok["objects"]["a"]["removed"] == 2
     assert ok["never_removed"] == ["b"]
+    # records without an aim (older runs) count their failures apart, not against an object
+    assert ok["unaimed_failures"] == 0  # the failed attempt has no grasp: neither
+    aimed = _record(["a", "b"], [None, None])
+    aimed["attempts"][0].update(grasp=[0.0] * 7, aimed="b")
+    aimed["attempts"][1].update(grasp=[0.0] * 7)
+    two = per_object_removal([aimed])
+    assert two["objects"]["b"]["failures"] == {"slipped": 1}
+    assert two["objects"]["a"]["failures"] == {} and two["unaimed_failures"] == 1
     with pytest.raises(ValueError, match="more often than it placed"):
         per_object_removal([_record(["a", "b"], ["a", "a"])])
 

@@ -305,3 +305,24 @@ def test_cli_scenario_is_recorded_and_checked(tmp_path):
     assert bad.exit_code == 2 and "'heap' is not one of 'packed', 'pile'" in bad.output
     bad = CliRunner().invoke(main, ["train", "--run-dir", str(tmp_path / "r"), "--scenario", "x"])
     assert bad.exit_code == 2 and "'x' is not one of 'packed', 'pile'" in bad.output
+
+
+def test_nearest_object_is_the_one_holding_or_nearest_the_point(world, objects):
+    scene = build_scene(world, objects, np.random.default_rng(5), n_objects=3)
+    assert len(scene.object_ids) >= 2
+    for body, parts in zip(scene.object_ids, scene.posed_parts(), strict=True):
+        piece = max(parts, key=lambda m: m.volume)
+        # the centre of a convex piece is inside it, so inside this body and no other's
+        assert scene.nearest_object(piece.centroid) == body
+        # 3 cm straight above the body's top: nearer to it than to any neighbour's shape
+        top = max(m.vertices[:, 2].max() for m in parts)
+        above = np.array([*piece.centroid[:2], top + 0.03])
+        others = [m for b, ps in zip(scene.object_ids, scene.posed_parts(), strict=True)
+                  if b != body for m in ps]
+        nearest_other = min(float(np.linalg.norm(m.nearest.on_surface([above])[0][0] - above))
+                            for m in others)
+        if nearest_other > 0.035:  # a neighbour as close is a fair tie; skip it
+            assert scene.nearest_object(above) == body
+    for body in list(scene.object_ids):
+        scene.remove_object(body)
+    assert scene.nearest_object([0.15, 0.15, 0.1]) is None
