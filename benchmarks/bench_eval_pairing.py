@@ -17,6 +17,9 @@ every file that has it (keyed by seed and round), so runs of other seeds add rou
 
     python benchmarks/bench_eval_pairing.py runs/eval/seed0.json runs/eval/seed1.json \
         --against runs/eval/base0.json runs/eval/base1.json --pair map6+cc+rank=heuristic+cc
+
+``--per-object`` ends with the per-object table of the pooled rounds (removals, the objects
+never removed, the failures aimed at each object by reason).
 """
 
 from __future__ import annotations
@@ -80,6 +83,8 @@ def main() -> None:
     parser.add_argument("--pair", action="append", default=[], metavar="MINE=THEIRS",
                         help="with --against: also pair row MINE with row THEIRS of the second "
                              "summary (e.g. map6+cc+twin=map6+cc); repeatable")
+    parser.add_argument("--per-object", action="store_true",
+                        help="also the per-object table of the pooled rounds")
     args = parser.parse_args()
     summary, results = _pooled(args.summary)
     ref = args.reference or summary["reference"]
@@ -145,6 +150,14 @@ def main() -> None:
                  for a in x["attempts"]]
         print(f"{key:<16} {r['rounds']:>6} {r.get('attempts', 0):>8} "
               f"{np.median(times) if times else float('nan'):16.3f}  {r.get('outcomes')}")
+    if args.per_object:
+        from sbi_grasp.evaluation import format_per_object, per_object_removal
+
+        print()
+        tables = {key: {"per_object": per_object_removal(list(rounds(key).values()))}
+                  for key in results}
+        for line in format_per_object({"results": tables}):
+            print(line)
 
 
 if __name__ == "__main__":
