@@ -40,7 +40,7 @@ from sbi_grasp.collision import carried_facts, cloud_counts
 
 __all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
            "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED", "CLEARANCE_MARGIN",
-           "CLEARANCE_WEIGHT"]
+           "CLEARANCE_WEIGHT", "abstained_rounds"]
 
 #: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
 RANK_SEED = 1000
@@ -261,6 +261,12 @@ class RankedCheckedPlanner:
         ranker: the ensemble of :func:`train_ranker` (or a path to it).
         clearance_margin, clearance_weight: the clearance term (below); ``clearance_weight=0``
             orders by the log ratio alone.
+        min_score: ``None`` (the default) always returns the candidates. A number makes the
+            planner decline the view, returning no grasp, when its first choice scores below
+            it or no candidate passed the check. Clutter removal then ends the round
+            (``no_grasp``), as VGN's protocol ends a round when no grasp clears its network's
+            quality threshold. :func:`abstained_rounds` computes the same rounds from a run
+            without a threshold, for any threshold.
 
     The candidates the check passed (predicted free or backed off to a free pose) go first, by
     ``log r̂_c(h, P) - clearance_weight · log(1 + near(h))``, highest first, where ``near`` counts
@@ -274,11 +280,16 @@ class RankedCheckedPlanner:
     Attributes:
         last: the check's scalars but those about its first choice, plus ``rank_pick`` (the
             check's place of the first returned candidate), ``rank_near`` (the first choice's
-            ``near``) and ``rank_seconds``.
+            ``near``), ``rank_score`` (its score), ``rank_passed`` (how many candidates
+            passed the check), ``rank_abstained`` (whether ``min_score`` declined the view) and
+            ``rank_seconds``.
     """
 
     def __init__(self, check, ranker, *, clearance_margin: float = CLEARANCE_MARGIN,
-                 clearance_weight: float = CLEARANCE_WEIGHT) -> None:
+                 clearance_weight: float = CLEARANCE_WEIGHT,
+                 min_score: float | None = None) -> None:
+        if min_score is not None and not np.isfinite(min_score):
+            raise ValueError(f"min_score must be a finite score or None, got {min_score}")
         if not (np.isfinite(clearance_margin) and clearance_margin >= 0):
             raise ValueError(f"clearance_margin must be a non-negative distance, got "
                              f"{clearance_margin}")
@@ -298,6 +309,7 @@ class RankedCheckedPlanner:
         self.check, self.ranker = check, ranker
         self.clearance_margin, self.clearance_weight = float(clearance_margin), \
             float(clearance_weight)
+        self.min_score = None if min_score is None else float(min_score)
         self.name = f"{getattr(check, 'name', type(check).__name__)} + ranker"
         self.occupancy = getattr(check, "occupancy", None)
         self.last: dict = {}
@@ -342,14 +354,49 @@ class RankedCheckedPlanner:
         chosen = ("free" if not hits[first] else "backed_off" if np.isfinite(moved[first])
                   else "flagged")
         self.last.update(rank_pick=int(order[0]), rank_near=int(near[order[0]]),
+                         rank_score=float(score[order[0]]), rank_passed=int(len(good)),
                          rank_seconds=time.perf_counter() - t0,
                          chosen=chosen)
-        return grasps[order]
+        abstain = self.min_score is not None and (
+            len(good) == 0 or score[order[0]] < self.min_score)
+        self.last["rank_abstained"] = bool(abstain)
+        return grasps[:0] if abstain else grasps[order]
 
     def close(self) -> None:
         close = getattr(self.check, "close", None)
         if close is not None:
             close()
+
+
+def abstained_rounds(rounds: list[dict[str, Any]], min_score: float) -> list[dict[str, Any]]:
+    """The rounds a :class:`RankedCheckedPlanner` with ``min_score`` gives, from the rounds of
+    one without it (the ``rounds`` of an ``evaluate`` summary's seed, ``rank_score`` and
+    ``rank_passed`` in each attempt's ``info``).
+
+    Declining a view ends the round before that attempt, and everything before it is the same
+    (same scenes, views and draws), so each round is cut at its first attempt whose first
+    choice scores below ``min_score`` or had no passed candidate; a cut round stops with
+    ``no_grasp``. Raises ``ValueError`` for an attempt without the scores (a record of an
+    unranked planner, or one written before they were kept).
+    """
+    out = []
+    for r in rounds:
+        attempts = r["attempts"]
+        cut = len(attempts)
+        for i, a in enumerate(attempts):
+            info = a.get("info") or {}
+            if "rank_score" not in info or "rank_passed" not in info:
+                raise ValueError(f"round {r.get('round')} attempt {i} has no rank_score: a "
+                                 "run of a ranked planner (evaluate --ranker) is needed")
+            if info["rank_passed"] == 0 or info["rank_score"] < min_score:
+                cut = i
+                break
+        kept = attempts[:cut]
+        successes = sum(a["outcome"] == "success" for a in kept)
+        out.append({**r, "attempts": kept, "n_attempts": len(kept), "successes": successes,
+                    "removed": successes,
+                    "stop": r["stop"] if cut == len(attempts) else "no_grasp"})
+    return out
 
 
 def main(argv=None) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -451,8 +452,9 @@ class _VariantPlanners:
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                  oracle_from=None, backoff=None, twin_density=None, ranker=None,
-                 ranker_clearance=None) -> None:
+                 ranker_clearance=None, ranker_min_score=None) -> None:
         self.model_dir = model_dir
+        self.ranker_min_score = ranker_min_score
         self.ranker = ranker
         self.ranker_clearance = ranker_clearance
         self.twin_density = twin_density
@@ -476,7 +478,8 @@ class _VariantPlanners:
             from inference.ranker import RankedCheckedPlanner
 
             planner = RankedCheckedPlanner(planner, self.ranker,
-                                           clearance_weight=self.ranker_clearance)
+                                           clearance_weight=self.ranker_clearance,
+                                           min_score=self.ranker_min_score)
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
@@ -615,6 +618,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="with --ranker: weight of the clearance term, log(1 + cloud points within "
                    "5 mm of the swept hand), against the ranker's log ratio (default 0.3; 0 "
                    "orders by the ranker alone)")
+@click.option("--ranker-min-score", type=float, default=None,
+              help="with --ranker: the planner declines a view whose first choice scores "
+                   "below this (or has no candidate the check passed), which ends the round, "
+                   "as VGN's quality threshold does (default: never declines; choose it on "
+                   "training objects with benchmarks/bench_abstain.py)")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
               help="processes running (planner, seed) pairs side by side; results are the "
                    "same as with one")
@@ -630,7 +638,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
              collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
-             backoff, workers, out, per_object) -> None:
+             ranker_min_score, backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -659,6 +667,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
     if ranker_clearance is not None and ranker is None:
         raise click.UsageError("--ranker-clearance weighs a term of --ranker, which is not given")
+    if ranker_min_score is not None and ranker is None:
+        raise click.UsageError("--ranker-min-score is a threshold on --ranker's score, which "
+                               "is not given")
+    if ranker_min_score is not None and not math.isfinite(ranker_min_score):
+        raise click.BadParameter(f"{ranker_min_score} is not a finite score",
+                                 param_hint="--ranker-min-score")
     if ranker is not None and not collision_check:
         raise click.UsageError("--ranker is an option of --collision-check, which is not given")
     if ranker is not None and not set(planners) & set(_RANKED):
@@ -703,9 +717,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                            "sha256": hashlib.sha256(ranker.read_bytes()).hexdigest()[:16],
                            "clearance_margin": CLEARANCE_MARGIN,
                            "clearance_weight": ranker_clearance}
+        if ranker_min_score is not None:
+            stamp["ranker"]["min_score"] = ranker_min_score
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
-                               oracle_from, backoff, twin_density, path(ranker), ranker_clearance)
+                               oracle_from, backoff, twin_density, path(ranker), ranker_clearance,
+                               ranker_min_score)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

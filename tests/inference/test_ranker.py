@@ -214,3 +214,73 @@ def test_the_rows_a_ranker_adds():
     assert keys(True, False, True, False, True) == ["map6+cc+rank", "heuristic+cc"]
     ranked = _evaluation_variants(("map6",), True, False, True, True, True)
     assert [(v.rank, v.twin) for v in ranked] == [(True, False), (True, True)]
+
+
+def test_a_min_score_declines_views_and_matches_the_cut_rounds(collected, tmp_path,
+                                                              monkeypatch):
+    """A run with --ranker-min-score gives the rounds that abstained_rounds cuts from a run
+    without it: the same attempts up to the first declined view, then the round ends."""
+    from inference.ranker import abstained_rounds
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("SBI_GRASP_OBJECTS", raising=False)
+    path = tmp_path / "r.pt"
+    train_ranker(collected / "data", path, members=1, epochs=1, progress=False)
+
+    def run(out, *extra):
+        res = CliRunner().invoke(main, ["evaluate", "--planner", "map6", "--collision-check",
+                                        "--checked-only", "--ranker", str(path), "--rounds", "3",
+                                        "--n-objects", "3", "--out", str(out), *extra])
+        assert res.exit_code == 0, res.output
+        summary = json.loads(out.read_text())
+        return summary, summary["results"]["map6+cc+rank"]["seeds"][0]["rounds"]
+
+    _, base = run(tmp_path / "base.json")
+    scores = sorted(a["info"]["rank_score"] for r in base for a in r["attempts"])
+    assert len(scores) >= 3
+    threshold = float(np.median(scores))  # declines some views, not all
+    summary, cut = run(tmp_path / "cut.json", "--ranker-min-score", str(threshold))
+    assert summary["models"]["ranker"]["min_score"] == threshold
+    expected = abstained_rounds(base, threshold)
+    assert sum(r["n_attempts"] for r in expected) < sum(r["n_attempts"] for r in base)
+    for got, want in zip(cut, expected, strict=True):
+        assert got["stop"] == want["stop"]
+        assert [a["grasp"] for a in got["attempts"]] == [a["grasp"] for a in want["attempts"]]
+        assert [a["outcome"] for a in got["attempts"]] == [a["outcome"]
+                                                           for a in want["attempts"]]
+        assert (got["successes"], got["removed"]) == (want["successes"], want["removed"])
+    assert all(a["info"]["rank_score"] >= threshold and not a["info"]["rank_abstained"]
+               for r in cut for a in r["attempts"])
+    # below every score: only views with no passed candidate are declined
+    def first_unpassed(r):
+        return next((i for i, a in enumerate(r["attempts"]) if a["info"]["rank_passed"] == 0),
+                    len(r["attempts"]))
+
+    assert [r["n_attempts"] for r in abstained_rounds(base, -np.inf)] == [
+        first_unpassed(r) for r in base]
+    unranked = [{**base[0], "attempts": [{**a, "info": {}} for a in base[0]["attempts"]]}]
+    with pytest.raises(ValueError, match="rank_score"):
+        abstained_rounds(unranked, threshold)
+    res = CliRunner().invoke(main, ["evaluate", "--planner", "map6", "--collision-check",
+                                    "--ranker-min-score", "1"])
+    assert res.exit_code == 2 and "--ranker-min-score is a threshold on --ranker" in res.output
+
+
+def test_a_min_score_above_every_score_declines_the_view(collected):
+    views = load_views(collected / "data")
+    points = views["points"][0]
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    always = RankedCheckedPlanner(check, trained.ratios[-1])
+    full = always.plan(points, np.random.default_rng(3))
+    assert always.last["rank_abstained"] is False
+    low = RankedCheckedPlanner(check, trained.ratios[-1], min_score=-1e9)
+    kept = low.plan(points, np.random.default_rng(3))
+    if always.last["rank_passed"]:  # a passed first choice scores above -1e9: kept as it is
+        np.testing.assert_array_equal(kept, full)
+    high = RankedCheckedPlanner(check, trained.ratios[-1], min_score=1e9)
+    out = high.plan(points, np.random.default_rng(3))
+    assert out.shape == (0, 7) and high.last["rank_abstained"] is True
+    assert high.last["rank_score"] == pytest.approx(always.last["rank_score"])
+    with pytest.raises(ValueError, match="min_score"):
+        RankedCheckedPlanner(check, trained.ratios[-1], min_score=float("nan"))
