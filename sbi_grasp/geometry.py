@@ -46,6 +46,7 @@ __all__ = [
     "TOP_DOWN",
     "yaw_to_matrix",
     "yaw_to_quat",
+    "vertical_twins",
 ]
 
 WORKSPACE_SIZE = 0.30
@@ -284,3 +285,22 @@ def yaw_to_matrix(u):
 def yaw_to_quat(u):
     """Scalar-last quaternion of :func:`yaw_to_matrix`. ``u: (*, 2)`` → ``(*, 4)``."""
     return matrix_to_quat(yaw_to_matrix(u))
+
+
+def vertical_twins(h: np.ndarray, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exactly top-down versions of the grasps that approach within ``max_tilt`` of straight down.
+
+    ``h: (K, 7)`` grasps, ``max_tilt`` in radians → ``(twins (M, 7), index (M,))``: for each
+    grasp ``h[index[i]]`` whose approach axis is within ``max_tilt`` of -z of F_S, the grasp with
+    the same TCP, its approach along -z and its closing axis the original's projected onto the
+    horizontal plane (NumPy only).
+    """
+    h = np.asarray(h, dtype=float).reshape(-1, 7)
+    if not 0 <= max_tilt < np.pi / 2:
+        raise ValueError(f"max_tilt must be in [0, π/2) radians, got {max_tilt}")
+    R = quat_to_matrix(h[:, 3:])
+    index = np.flatnonzero(-R[:, 2, 2] >= np.cos(max_tilt) - 1e-12)
+    y = R[index, :2, 1]  # closing axes, horizontal part (|y_z| <= sin(max_tilt) < 1)
+    y = y / np.linalg.norm(y, axis=1, keepdims=True)
+    twins = np.concatenate([h[index, :3], yaw_to_quat(np.stack([-y[:, 1], y[:, 0]], 1))], 1)
+    return twins, index
