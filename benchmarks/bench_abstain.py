@@ -14,8 +14,8 @@ points below the run's (choose it on training objects, then read other runs at i
     python benchmarks/bench_abstain.py runs/ev/trp_s10.json runs/ev/trp_s11.json --dr-loss 1
     python benchmarks/bench_abstain.py runs/ev/pt_s0.json --min-score -3.2 --figure abstain.png
 
-Several summaries are pooled (their seeds must differ); ``--row`` names the ranked row
-(default: the only row with ranker scores).
+Several summaries are pooled (seeds of the same settings must differ); ``--row`` names the
+ranked row (default: the only row with ranker scores).
 """
 
 from __future__ import annotations
@@ -30,7 +30,10 @@ def load_rounds(paths, row=None):
     """The ranked row's name and its rounds, pooled over the summaries at ``paths``."""
     rounds, name, seen = [], row, set()
     for path in paths:
-        results = json.loads(open(path).read())["results"]
+        summary = json.loads(open(path).read())
+        results = summary["results"]
+        setting = json.dumps({k: v for k, v in summary["config"].items() if k != "rounds"},
+                             sort_keys=True)
         ranked = [k for k, v in results.items()
                   if any("rank_score" in (a.get("info") or {}) for s in v["seeds"]
                          for r in s["rounds"] for a in r["attempts"])]
@@ -40,9 +43,10 @@ def load_rounds(paths, row=None):
                              f"{', '.join(ranked) or 'none'})")
         name = key
         for s in results[key]["seeds"]:
-            if s["seed"] in seen:
-                raise SystemExit(f"seed {s['seed']} appears in two of {paths}")
-            seen.add(s["seed"])
+            if (setting, s["seed"]) in seen:
+                raise SystemExit(f"seed {s['seed']} of the same settings appears in two of "
+                                 f"{paths}")
+            seen.add((setting, s["seed"]))
             rounds += s["rounds"]
     return name, rounds
 
