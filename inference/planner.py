@@ -28,7 +28,7 @@ from inference.posterior import (
     sites_to_grasps,
 )
 from sbi_grasp.data.proposals import uniform_positions
-from sbi_grasp.geometry import random_quat, vertical_twins
+from sbi_grasp.geometry import random_quat, vertical_copies
 
 __all__ = ["MapPlanner", "PosteriorSamplePlanner", "BestOfProposalPlanner", "HeuristicPlanner"]
 
@@ -76,11 +76,11 @@ class MapPlanner(_PosteriorPlanner):
     ``MapPlanner(..., proposal="prior", num_steps=100, patience=None, lr=0.01,
     trace_free=False)`` plans with the paper's settings (exact p_0 candidates, 100 steps).
 
-    ``vertical_twins`` (degrees, default 0: none) appends, after the ``top_k`` candidates, an
-    exactly top-down twin of every candidate that approaches within that angle of straight down
-    (:func:`sbi_grasp.geometry.vertical_twins`: same TCP, closing axis made horizontal). They
+    ``vertical_copies`` (degrees, default 0: none) appends, after the ``top_k`` candidates, an
+    exactly top-down copy of every candidate that approaches within that angle of straight down
+    (:func:`sbi_grasp.geometry.vertical_copies`: same TCP, closing axis made horizontal). They
     come last in the list; a planner that reorders the candidates
-    (:class:`inference.ranker.RankedCheckedPlanner`) chooses between a candidate and its twin.
+    (:class:`inference.ranker.RankedCheckedPlanner`) chooses between a candidate and its copy.
     """
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
@@ -88,12 +88,12 @@ class MapPlanner(_PosteriorPlanner):
                  proposal: str = "grid", patience: int | None = MAP_PATIENCE,
                  lr: float | dict = MAP_LR, trace_free: bool = True,
                  device: str | torch.device | None = None, name: str | None = None,
-                 vertical_twins: float = 0.0) -> None:
+                 vertical_copies: float = 0.0) -> None:
         super().__init__(occupancy, ratios, model, device)
-        if not 0 <= vertical_twins < 90:
-            raise ValueError(f"vertical_twins is an angle in [0, 90) degrees, got "
-                             f"{vertical_twins}")
-        self.vertical_twins = float(vertical_twins)
+        if not 0 <= vertical_copies < 90:
+            raise ValueError(f"vertical_copies is an angle in [0, 90) degrees, got "
+                             f"{vertical_copies}")
+        self.vertical_copies = float(vertical_copies)
         self.num_candidates, self.top_k, self.num_steps = num_candidates, top_k, num_steps
         self.settings = {"proposal": proposal, "patience": patience, "lr": lr,
                          "trace_free": trace_free}
@@ -106,10 +106,10 @@ class MapPlanner(_PosteriorPlanner):
                        return_all=True, **self.settings)
         self.last = res
         grasps = res["grasps"].double().cpu().numpy()
-        if self.vertical_twins > 0:
-            twins, _ = vertical_twins(grasps, np.radians(self.vertical_twins))
-            res["vertical_twins"] = len(twins)
-            grasps = np.concatenate([grasps, twins])
+        if self.vertical_copies > 0:
+            copies, _ = vertical_copies(grasps, np.radians(self.vertical_copies))
+            res["vertical_copies"] = len(copies)
+            grasps = np.concatenate([grasps, copies])
         return grasps
 
 

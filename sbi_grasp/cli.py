@@ -452,9 +452,9 @@ class _VariantPlanners:
 
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                  oracle_from=None, backoff=None, twin_density=None, ranker=None,
-                 ranker_clearance=None, ranker_min_score=None, vertical_twins=None) -> None:
+                 ranker_clearance=None, ranker_min_score=None, vertical_copies=None) -> None:
         self.model_dir = model_dir
-        self.vertical_twins = vertical_twins
+        self.vertical_copies = vertical_copies
         self.ranker_min_score = ranker_min_score
         self.ranker = ranker
         self.ranker_clearance = ranker_clearance
@@ -470,8 +470,8 @@ class _VariantPlanners:
                                      model_dir_topdown=self.model_dir_topdown,
                                      oracle_candidates=self.oracle_candidates,
                                      oracle_from=self.oracle_from)
-        if variant.rank and self.vertical_twins:
-            planner.vertical_twins = float(self.vertical_twins)
+        if variant.rank and self.vertical_copies:
+            planner.vertical_copies = float(self.vertical_copies)
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
@@ -621,9 +621,9 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="with --ranker: weight of the clearance term, log(1 + cloud points within "
                    "5 mm of the swept hand), against the ranker's log ratio (default 0.3; 0 "
                    "orders by the ranker alone)")
-@click.option("--vertical-twins", type=click.FloatRange(min=0.0, max=89.0), default=None,
+@click.option("--vertical-copies", type=click.FloatRange(min=0.0, max=89.0), default=None,
               help="with --ranker: the MAP planners' candidates that approach within this many "
-                   "degrees of straight down also get an exactly top-down twin (same TCP, "
+                   "degrees of straight down also get an exactly top-down copy (same TCP, "
                    "closing axis made horizontal), and the ranker chooses among them all "
                    "(default: none)")
 @click.option("--ranker-min-score", type=float, default=None,
@@ -646,7 +646,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
              collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
-             vertical_twins, ranker_min_score, backoff, workers, out, per_object) -> None:
+             vertical_copies, ranker_min_score, backoff, workers, out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -675,13 +675,13 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         raise click.UsageError("--twin-density is an option of --twin-check, which is not given")
     if ranker_clearance is not None and ranker is None:
         raise click.UsageError("--ranker-clearance weighs a term of --ranker, which is not given")
-    if vertical_twins is not None and ranker is None:
-        raise click.UsageError("--vertical-twins adds candidates for --ranker to choose among, "
+    if vertical_copies is not None and ranker is None:
+        raise click.UsageError("--vertical-copies adds candidates for --ranker to choose among, "
                                "which is not given")
-    twinless = sorted(set(planners) & set(_RANKED) - {"map6", "map6-ref"})
-    if vertical_twins is not None and twinless:
-        raise click.UsageError(f"--vertical-twins adds candidates to the MAP planners (map6, "
-                               f"map6-ref) only, not to {', '.join(twinless)}")
+    copyless = sorted(set(planners) & set(_RANKED) - {"map6", "map6-ref"})
+    if vertical_copies is not None and copyless:
+        raise click.UsageError(f"--vertical-copies adds candidates to the MAP planners (map6, "
+                               f"map6-ref) only, not to {', '.join(copyless)}")
     if ranker_min_score is not None and ranker is None:
         raise click.UsageError("--ranker-min-score is a threshold on --ranker's score, which "
                                "is not given")
@@ -734,12 +734,12 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                            "clearance_weight": ranker_clearance}
         if ranker_min_score is not None:
             stamp["ranker"]["min_score"] = ranker_min_score
-        if vertical_twins is not None:
-            stamp["ranker"]["vertical_twins"] = vertical_twins
+        if vertical_copies is not None:
+            stamp["ranker"]["vertical_copies"] = vertical_copies
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker), ranker_clearance,
-                               ranker_min_score, vertical_twins)
+                               ranker_min_score, vertical_copies)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -46,7 +46,7 @@ __all__ = [
     "TOP_DOWN",
     "yaw_to_matrix",
     "yaw_to_quat",
-    "vertical_twins",
+    "vertical_copies",
 ]
 
 WORKSPACE_SIZE = 0.30
@@ -287,10 +287,10 @@ def yaw_to_quat(u):
     return matrix_to_quat(yaw_to_matrix(u))
 
 
-def vertical_twins(h: np.ndarray, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
+def vertical_copies(h: np.ndarray, max_tilt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exactly top-down versions of the grasps that approach within ``max_tilt`` of straight down.
 
-    ``h: (K, 7)`` grasps, ``max_tilt`` in radians → ``(twins (M, 7), index (M,))``: for each
+    ``h: (K, 7)`` grasps, ``max_tilt`` in radians → ``(copies (M, 7), index (M,))``: for each
     grasp ``h[index[i]]`` whose approach axis is within ``max_tilt`` of -z of F_S, the grasp with
     the same TCP, its approach along -z and its closing axis the original's projected onto the
     horizontal plane (NumPy only).
@@ -302,5 +302,5 @@ def vertical_twins(h: np.ndarray, max_tilt: float) -> tuple[np.ndarray, np.ndarr
     index = np.flatnonzero(-R[:, 2, 2] >= np.cos(max_tilt) - 1e-12)
     y = R[index, :2, 1]  # closing axes, horizontal part (|y_z| <= sin(max_tilt) < 1)
     y = y / np.linalg.norm(y, axis=1, keepdims=True)
-    twins = np.concatenate([h[index, :3], yaw_to_quat(np.stack([-y[:, 1], y[:, 0]], 1))], 1)
-    return twins, index
+    copies = np.concatenate([h[index, :3], yaw_to_quat(np.stack([-y[:, 1], y[:, 0]], 1))], 1)
+    return copies, index

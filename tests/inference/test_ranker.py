@@ -286,28 +286,28 @@ def test_a_min_score_above_every_score_declines_the_view(collected):
         RankedCheckedPlanner(check, trained.ratios[-1], min_score=float("nan"))
 
 
-def test_vertical_twins_join_the_candidates_the_ranker_orders(collected):
-    from sbi_grasp.geometry import vertical_twins
+def test_vertical_copies_join_the_candidates_the_ranker_orders(collected):
+    from sbi_grasp.geometry import vertical_copies
 
     views = load_views(collected / "data")
     points = views["points"][0]
     trained = load_trained(None, model="packed_6dof")
     plain = MapPlanner(trained.occupancy, trained.ratios, trained.model)
-    twinned = MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_twins=60)
+    copied = MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_copies=60)
     a = plain.plan(points, np.random.default_rng(5))
-    b = twinned.plan(points, np.random.default_rng(5))
-    twins, _ = vertical_twins(a, np.radians(60))
-    assert len(twins) > 0  # the MAP candidates of a packed scene come from above
-    np.testing.assert_allclose(b, np.concatenate([a, twins]), atol=1e-6)
-    assert twinned.last["vertical_twins"] == len(twins)
-    ranked = RankedCheckedPlanner(CollisionCheckedPlanner(twinned), trained.ratios[-1])
+    b = copied.plan(points, np.random.default_rng(5))
+    copies, _ = vertical_copies(a, np.radians(60))
+    assert len(copies) > 0  # the MAP candidates of a packed scene come from above
+    np.testing.assert_allclose(b, np.concatenate([a, copies]), atol=1e-6)
+    assert copied.last["vertical_copies"] == len(copies)
+    ranked = RankedCheckedPlanner(CollisionCheckedPlanner(copied), trained.ratios[-1])
     out = ranked.plan(points, np.random.default_rng(5))
-    assert len(out) == len(b)  # the ranker orders candidates and twins together
-    with pytest.raises(ValueError, match="vertical_twins"):
-        MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_twins=90)
+    assert len(out) == len(b)  # the ranker orders candidates and copies together
+    with pytest.raises(ValueError, match="vertical_copies"):
+        MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_copies=90)
     res = CliRunner().invoke(main, ["evaluate", "--planner", "map6", "--collision-check",
-                                    "--vertical-twins", "25"])
-    assert res.exit_code == 2 and "--vertical-twins adds candidates for --ranker" in res.output
+                                    "--vertical-copies", "25"])
+    assert res.exit_code == 2 and "--vertical-copies adds candidates for --ranker" in res.output
     res = CliRunner().invoke(main, ["evaluate", "--planner", "sample6", "--collision-check",
-                                    "--ranker", "shipped", "--vertical-twins", "25"])
+                                    "--ranker", "shipped", "--vertical-copies", "25"])
     assert res.exit_code == 2 and "not to sample6" in res.output

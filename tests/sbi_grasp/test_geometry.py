@@ -96,7 +96,7 @@ def test_random_grasps_are_uniform_unit_grasps(dof):
         g.random_grasps(3, np.random.default_rng(0), dof=5)
 
 
-def test_vertical_twins_point_straight_down_and_keep_tcp_and_closing_direction():
+def test_vertical_copies_point_straight_down_and_keep_tcp_and_closing_direction():
     rng = np.random.default_rng(0)
     # grasps tilted 0-40 degrees from straight down about random horizontal axes, random yaw
     n = 200
@@ -106,19 +106,19 @@ def test_vertical_twins_point_straight_down_and_keep_tcp_and_closing_direction()
     yaw = g.yaw_to_quat(np.stack([np.cos(u := rng.uniform(0, 2 * np.pi, n)), np.sin(u)], 1))
     q = g.quat_multiply(g.quat_from_axis_angle(axis, tilt), yaw)
     h = np.concatenate([rng.uniform(0, 0.3, (n, 3)), q], 1)
-    twins, index = g.vertical_twins(h, np.radians(25))
+    copies, index = g.vertical_copies(h, np.radians(25))
     np.testing.assert_array_equal(index, np.flatnonzero(tilt <= np.radians(25) + 1e-9))
     assert 0 < len(index) < n
-    R, R0 = g.quat_to_matrix(twins[:, 3:]), g.quat_to_matrix(h[index, 3:])
+    R, R0 = g.quat_to_matrix(copies[:, 3:]), g.quat_to_matrix(h[index, 3:])
     np.testing.assert_allclose(R[:, :, 2], np.tile([0, 0, -1.0], (len(index), 1)), atol=1e-9)
     np.testing.assert_allclose(np.linalg.det(R), 1, atol=1e-9)
-    np.testing.assert_array_equal(twins[:, :3], h[index, :3])
+    np.testing.assert_array_equal(copies[:, :3], h[index, :3])
     y0 = R0[:, :, 1] * [1, 1, 0]
     y0 /= np.linalg.norm(y0, axis=1, keepdims=True)
     np.testing.assert_allclose(R[:, :, 1], y0, atol=1e-9)  # the same closing direction
-    # a grasp already straight down is its own twin (as a rotation)
-    same, _ = g.vertical_twins(np.concatenate([h[:5, :3], yaw[:5]], 1), 0.0)
+    # a grasp already straight down is its own copy (as a rotation)
+    same, _ = g.vertical_copies(np.concatenate([h[:5, :3], yaw[:5]], 1), 0.0)
     np.testing.assert_allclose(g.quat_to_matrix(same[:, 3:]), g.quat_to_matrix(yaw[:5]),
                                atol=1e-9)
     with pytest.raises(ValueError, match="max_tilt"):
-        g.vertical_twins(h, np.pi / 2)
+        g.vertical_copies(h, np.pi / 2)
