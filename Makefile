@@ -19,8 +19,12 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
+# Scripts that read other runs' outputs (a required argument) are listed, not run: see their
+# docstrings for the commands.
 bench: $(STAMP)
-	for f in benchmarks/bench_*.py; do $(BIN)/python $$f || exit 1; done
+	for f in benchmarks/bench_*.py; do \
+	  if grep -q 'nargs="+"\|required=True' $$f; then echo "$$f: reads other runs' outputs, not run"; \
+	  else $(BIN)/python $$f || exit 1; fi; done
 
 # The three shipped models, rebuilt from scratch (hours on 2 cores; see BENCHMARKS.md). Each
 # `train` is resumable: rerun `make models` after a kill and it goes on from the last finished

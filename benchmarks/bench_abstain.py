@@ -12,7 +12,7 @@ points below the run's (choose it on training objects, then read other runs at i
 ``--min-score``):
 
     python benchmarks/bench_abstain.py runs/ev/trp_s10.json runs/ev/trp_s11.json --dr-loss 1
-    python benchmarks/bench_abstain.py runs/ev/pt_s0.json --min-score -3.2 --figure abstain.png
+    python benchmarks/bench_abstain.py runs/ev/pt_s0.json --min-score -1.094 --figure abstain.png
 
 Several summaries are pooled (seeds of the same settings must differ); ``--row`` names the
 ranked row (default: the only row with ranker scores).
