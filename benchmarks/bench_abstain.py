@@ -51,15 +51,10 @@ def load_rounds(paths, row=None):
     return name, rounds
 
 
-def _counts(rounds):
-    return (np.array([r["successes"] for r in rounds], float),
-            np.array([r["n_attempts"] for r in rounds], float),
-            np.array([r["removed"] for r in rounds], float),
-            np.array([r["placed"] for r in rounds], float))
-
-
 def rates(rounds, base):
     """GSR and DR of ``rounds`` with intervals, and their paired differences to ``base`` (%)."""
+    from bench_eval_pairing import _counts  # the sibling script (this folder is on sys.path)
+
     from sbi_grasp.evaluation.stats import paired_ratio_difference, ratio_interval
 
     a, b, ra, pa = _counts(rounds)
@@ -84,6 +79,7 @@ def main() -> None:
     parser.add_argument("--figure", default=None, help="PNG of GSR and DR against the threshold")
     args = parser.parse_args()
     name, base = load_rounds(args.summary, args.row)
+    abstained_rounds(base, -np.inf)  # refuses attempts without the ranker's scores
     attempts = [a for r in base for a in r["attempts"]]
     score = np.array([a["info"]["rank_score"] if a["info"]["rank_passed"] else -np.inf
                       for a in attempts])

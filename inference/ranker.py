@@ -379,6 +379,8 @@ def abstained_rounds(rounds: list[dict[str, Any]], min_score: float) -> list[dic
     ``no_grasp``. Raises ``ValueError`` for an attempt without the scores (a record of an
     unranked planner, or one written before they were kept).
     """
+    from sbi_grasp.evaluation.protocol import RoundRecord
+
     out = []
     for r in rounds:
         attempts = r["attempts"]
@@ -391,11 +393,10 @@ def abstained_rounds(rounds: list[dict[str, Any]], min_score: float) -> list[dic
             if info["rank_passed"] == 0 or info["rank_score"] < min_score:
                 cut = i
                 break
-        kept = attempts[:cut]
-        successes = sum(a["outcome"] == "success" for a in kept)
-        out.append({**r, "attempts": kept, "n_attempts": len(kept), "successes": successes,
-                    "removed": successes,
-                    "stop": r["stop"] if cut == len(attempts) else "no_grasp"})
+        record = RoundRecord.from_dict(r)
+        if cut < len(attempts):
+            record.attempts, record.stop = record.attempts[:cut], "no_grasp"
+        out.append({**r, **record.to_dict()})
     return out
 
 

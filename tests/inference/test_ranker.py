@@ -35,6 +35,14 @@ def collected(tmp_path_factory):
     return root
 
 
+def _first_view_and_check(collected):
+    """The first collected view's cloud, the shipped 6-DoF model and its checked MAP planner."""
+    points = load_views(collected / "data")["points"][0]
+    trained = load_trained(None, model="packed_6dof")
+    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    return points, trained, check
+
+
 def test_collect_labels_every_checked_candidate_and_resumes(collected):
     f = collected / "data" / "packed" / "round00000.npz"
     assert f.exists() and not list(f.parent.glob("*.tmp*"))
@@ -103,10 +111,7 @@ def test_the_ranker_learns_an_order_within_views(collected, tmp_path):
 
 
 def test_the_ranked_planner_puts_passed_candidates_first_by_score(collected):
-    views = load_views(collected / "data")
-    points = views["points"][0]
-    trained = load_trained(None, model="packed_6dof")
-    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    points, trained, check = _first_view_and_check(collected)
     # a ranker of the model's own last round stands in for a trained one: any ensemble orders
     planner = RankedCheckedPlanner(check, trained.ratios[-1])
     out = planner.plan(points, np.random.default_rng(3))
@@ -267,10 +272,7 @@ def test_a_min_score_declines_views_and_matches_the_cut_rounds(collected, tmp_pa
 
 
 def test_a_min_score_above_every_score_declines_the_view(collected):
-    views = load_views(collected / "data")
-    points = views["points"][0]
-    trained = load_trained(None, model="packed_6dof")
-    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
+    points, trained, check = _first_view_and_check(collected)
     always = RankedCheckedPlanner(check, trained.ratios[-1])
     full = always.plan(points, np.random.default_rng(3))
     assert always.last["rank_abstained"] is False
@@ -289,9 +291,7 @@ def test_a_min_score_above_every_score_declines_the_view(collected):
 def test_vertical_copies_join_the_candidates_the_ranker_orders(collected):
     from sbi_grasp.geometry import vertical_copies
 
-    views = load_views(collected / "data")
-    points = views["points"][0]
-    trained = load_trained(None, model="packed_6dof")
+    points, trained, _ = _first_view_and_check(collected)
     plain = MapPlanner(trained.occupancy, trained.ratios, trained.model)
     copied = MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_copies=60)
     a = plain.plan(points, np.random.default_rng(5))
