@@ -122,3 +122,61 @@ def test_vertical_copies_point_straight_down_and_keep_tcp_and_closing_direction(
                                atol=1e-9)
     with pytest.raises(ValueError, match="max_tilt"):
         g.vertical_copies(h, np.pi / 2)
+
+
+def _box_cloud(rng, half, yaw, centre, n=3000):
+    """Points on the four sides and the top of an upright box (half sizes ``half``) turned by
+    ``yaw`` about z and standing at ``centre`` (its middle), with their exact normals."""
+    hx, hy, hz = half
+    faces = [(0, hx), (0, -hx), (1, hy), (1, -hy), (2, hz)]
+    pts, nrm = [], []
+    for axis, offset in faces:
+        p = rng.uniform(-1, 1, (n // len(faces), 3)) * np.array(half)
+        p[:, axis] = offset
+        nn = np.zeros_like(p)
+        nn[:, axis] = np.sign(offset)
+        pts.append(p)
+        nrm.append(nn)
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return np.concatenate(pts) @ Rz.T + centre, np.concatenate(nrm) @ Rz.T, Rz
+
+
+def test_aligned_copies_close_across_faces_and_centre_on_the_box():
+    rng = np.random.default_rng(0)
+    yaw = np.radians(20)
+    centre = np.array([0.15, 0.15, 0.10])
+    points, normals, Rz = _box_cloud(rng, (0.033, 0.033, 0.05), yaw, centre)
+    # top-down grasps 1.5 cm below the top, off the box's axis by up to 6 mm, closing 30-45°
+    # off the faces
+    turns = np.radians([30.0, 38.0, 45.0, -35.0])
+    h = []
+    for t in turns:
+        tcp = centre + np.array([0.0, 0.0, 0.035]) + rng.uniform(-0.006, 0.006, 3) * [1, 1, 0]
+        h.append(np.concatenate([tcp, g.quat_multiply(
+            g.quat_from_axis_angle(np.array([0, 0, 1.0]), yaw + t), np.array([1.0, 0, 0, 0]))]))
+    h = np.array(h)
+    copies, index = g.aligned_copies(h, points, normals)
+    assert set(index) == set(range(len(h)))  # every grasp gets at least one copy
+    R, R0 = g.quat_to_matrix(copies[:, 3:]), g.quat_to_matrix(h[index, 3:])
+    # the approach is kept, the closing axis lies within 3° of a face normal (x or y of the box)
+    np.testing.assert_allclose(R[:, :, 2], R0[:, :, 2], atol=1e-9)
+    y_box = R[:, :, 1] @ Rz  # closing axes in the box's frame
+    assert np.all(np.max(np.abs(y_box[:, :2]), axis=1) > np.cos(np.radians(3)))
+    # centred: the TCP lies on the box's axis along the closing direction (within 2 mm), and
+    # moved only along it
+    off = copies[:, :3] - centre
+    assert np.all(np.abs(np.einsum("ni,ni->n", off, R[:, :, 1])) < 0.002)
+    moved = copies[:, :3] - h[index, :3]
+    np.testing.assert_allclose(np.einsum("ni,ni->n", moved, R[:, :, 0]), 0, atol=1e-9)
+    np.testing.assert_allclose(np.einsum("ni,ni->n", moved, R[:, :, 2]), 0, atol=1e-9)
+    # a grasp already across the faces and centred gets no copy; its copy's copy neither
+    aligned, _ = g.aligned_copies(copies, points, normals)
+    assert len(aligned) == 0
+    # a box wider than the opening (8.4 cm across) gets none
+    wide, wide_n, _ = _box_cloud(rng, (0.042, 0.042, 0.05), yaw, centre)
+    assert len(g.aligned_copies(h, wide, wide_n)[0]) == 0
+    # nothing between the fingers: no copy
+    assert len(g.aligned_copies(h + [0.3, 0, 0, 0, 0, 0, 0], points, normals)[0]) == 0
+    with pytest.raises(ValueError, match="normals"):
+        g.aligned_copies(h, points, normals[:-1])
