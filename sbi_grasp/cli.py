@@ -453,8 +453,9 @@ class _VariantPlanners:
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                  oracle_from=None, backoff=None, twin_density=None, ranker=None,
                  ranker_clearance=None, ranker_min_score=None, vertical_copies=None,
-                 aligned_copies=False) -> None:
+                 aligned_copies=False, width_check=False) -> None:
         self.model_dir = model_dir
+        self.width_check = width_check
         self.vertical_copies = vertical_copies
         self.aligned_copies = aligned_copies
         self.ranker_min_score = ranker_min_score
@@ -487,6 +488,10 @@ class _VariantPlanners:
             planner = RankedCheckedPlanner(planner, self.ranker,
                                            clearance_weight=self.ranker_clearance,
                                            min_score=self.ranker_min_score)
+        if variant.collision_check and self.width_check:
+            from sbi_grasp.collision import WidthCheckedPlanner
+
+            planner = WidthCheckedPlanner(planner, candidates="passed")
         if variant.twin:
             from sbi_grasp.twin import TWIN_DENSITY, TwinCheckedPlanner
 
@@ -635,6 +640,11 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "also get a copy turned about the approach to close along the surface "
                    "normals the cloud shows between the fingers, centred on those points; the "
                    "ranker chooses among them all")
+@click.option("--width-check", is_flag=True,
+              help="with --collision-check: the checked rows skip candidates whose object's "
+                   "top, as the cloud shows it, is wider than the open hand (less 2 mm a "
+                   "side) in every direction, and decline a view (ending the round) when "
+                   "every candidate that passed the check is such")
 @click.option("--ranker-min-score", type=float, default=None,
               help="with --ranker: the planner declines a view whose first choice scores "
                    "below this (or has no candidate the check passed), which ends the round, "
@@ -655,8 +665,8 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
              collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
-             vertical_copies, aligned_copies, ranker_min_score, backoff, workers, out,
-             per_object) -> None:
+             vertical_copies, aligned_copies, width_check, ranker_min_score, backoff, workers,
+             out, per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -697,6 +707,9 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         if given and copyless:
             raise click.UsageError(f"{flag} adds candidates to the MAP planners (map6, "
                                    f"map6-ref) only, not to {', '.join(copyless)}")
+    if width_check and not collision_check:
+        raise click.UsageError("--width-check is an option of --collision-check, which is not "
+                               "given")
     if ranker_min_score is not None and ranker is None:
         raise click.UsageError("--ranker-min-score is a threshold on --ranker's score, which "
                                "is not given")
@@ -733,6 +746,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
         stamp["oracle_from"] = oracle_from
     if collision_check:
         stamp["backoff"], stamp["backoff_order"] = backoff, "shortest move first"
+        if width_check:
+            from sbi_grasp.collision import MAX_TOP_WIDTH
+
+            stamp["width_check"] = {"max_width": MAX_TOP_WIDTH}
     if twin_check:
         from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
 
@@ -756,7 +773,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker), ranker_clearance,
-                               ranker_min_score, vertical_copies, aligned_copies)
+                               ranker_min_score, vertical_copies, aligned_copies, width_check)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -268,7 +268,8 @@ class CollisionCheckedPlanner:
             planned), ``cloud`` and ``occupancy`` (each check's own flags; ``None`` without a
             query), ``backoff`` (distance each candidate was moved, ``nan`` where no step
             freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
-            as planned), ``backed_off`` (flagged ones a back-off freed), ``chosen``, what the
+            as planned), ``backed_off`` (flagged ones a back-off freed), ``passed`` (the two
+            together: the first ``passed`` returned candidates), ``chosen``, what the
             first returned candidate is (``"free"``, ``"backed_off"`` or ``"flagged"``), and
             ``chosen_backoff``, how far it was moved (``None`` when flagged), and ``order``,
             the planner's index of each returned candidate.
@@ -328,7 +329,8 @@ class CollisionCheckedPlanner:
         chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
                      "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
-                     "backed_off": int(repaired.sum()), "chosen": chosen,
+                     "backed_off": int(repaired.sum()), "passed": int((~hits | repaired).sum()),
+                     "chosen": chosen,
                      "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
                                         else None),
                      "order": order}
@@ -398,6 +400,83 @@ class CollisionCheckedPlanner:
             probe = nxt
         return np.array([positions[r][hi[r]] if hi[r] >= 0 else -1 for r in range(n)],
                         dtype=int)
+
+    def close(self) -> None:
+        close = getattr(self.planner, "close", None)
+        if close is not None:
+            close()
+
+
+#: The widest top :class:`WidthCheckedPlanner` lets the Panda hand close across: its inner gap
+#: (0.0777 m) less 2 mm on each side.
+MAX_TOP_WIDTH = 0.0737
+
+
+class WidthCheckedPlanner:
+    """Any planner that skips candidates on objects too wide for the hand to close across.
+
+    For the wrapped planner's candidates in its order, the width of the top of what each one
+    aims at (:func:`sbi_grasp.perception.top_width` at its TCP) is compared with
+    ``max_width``; the first candidate whose object is narrow enough (or whose closing axis
+    is more than ``max_closing_tilt`` off the horizontal: it does not close across the top)
+    goes first, the skipped ones last. With ``candidates`` (a fact of the wrapped planner's
+    ``last``, e.g. ``"passed"`` of :class:`CollisionCheckedPlanner`, carried on by the ranked
+    planner: how many of its first candidates passed its checks) only those are read. When none
+    of them is narrow enough the planner declines the view and returns no grasp, which ends a
+    clutter-removal round: an object wider than the open hand in every direction cannot be
+    lifted, and the camera sees at most its width. A view with no candidate to read (none
+    planned, or none passed) is returned as planned.
+
+    Attributes:
+        last: the wrapped planner's scalar facts and ``width_first`` (the width of the first
+            choice's top, ``nan`` without points there), ``width_skipped`` (candidates skipped)
+            and ``width_declined``.
+    """
+
+    def __init__(self, planner: Any, *, max_width: float = MAX_TOP_WIDTH,
+                 max_closing_tilt: float = 30.0, candidates: str | None = None) -> None:
+        if not (np.isfinite(max_width) and max_width > 0):
+            raise ValueError(f"max_width must be a positive width, got {max_width}")
+        if not 0 <= max_closing_tilt <= 90:
+            raise ValueError(f"max_closing_tilt is an angle in [0, 90] degrees, got "
+                             f"{max_closing_tilt}")
+        self.planner, self.max_width = planner, float(max_width)
+        self.max_closing_tilt, self.candidates = float(max_closing_tilt), candidates
+        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + width check"
+        self.occupancy = getattr(planner, "occupancy", None)
+        self.last: dict = {}
+
+    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        from sbi_grasp.geometry import quat_to_matrix
+        from sbi_grasp.perception import top_width
+
+        grasps = np.asarray(self.planner.plan(points, rng))
+        inner = dict(getattr(self.planner, "last", None) or {})
+        inner.update(getattr(self.planner, "last_info", None) or {})
+        self.last = carried_facts(inner)
+        n = len(grasps)
+        if self.candidates is not None:
+            n = min(n, int(self.last.get(self.candidates, n)))
+        if n == 0:  # nothing to read (no grasp, or none passed the wrapped checks): as planned
+            self.last.update(width_first=float("nan"), width_skipped=0, width_declined=False)
+            return grasps
+        across = np.abs(quat_to_matrix(grasps[:n, 3:])[:, 2, 1]) <= np.sin(
+            np.radians(self.max_closing_tilt)) if n else np.zeros(0, bool)
+        first, width = None, float("nan")
+        for i in range(n):
+            width = top_width(points, grasps[i, :3]) if across[i] else float("nan")
+            if not width > self.max_width:  # narrow enough, unknown, or not across the top
+                first = i
+                break
+        self.last.update(width_first=width if first is not None else float("nan"),
+                         width_skipped=int(n if first is None else first),
+                         width_declined=first is None)
+        if first is None:
+            return grasps[:0]
+        if first == 0:  # the first choice stands, and with it what the wrapped planner says of it
+            self.last.update({k: v for k, v in inner.items()
+                              if k.startswith("chosen") and (np.isscalar(v) or v is None)})
+        return np.concatenate([grasps[first:], grasps[:first]])
 
     def close(self) -> None:
         close = getattr(self.planner, "close", None)

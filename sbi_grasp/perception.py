@@ -67,6 +67,8 @@ __all__ = [
     "resample_points",
     "voxel_downsample",
     "point_normals",
+    "caliper_width",
+    "top_width",
     "point_cloud",
     "prepare_cloud",
     "cloud_from_depth",
@@ -751,3 +753,51 @@ def point_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
     _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
     return vectors[:, :, 0]
+
+
+def caliper_width(xy: np.ndarray) -> float:
+    """The smallest width of the planar point set ``xy (N, 2)`` over all directions (the
+    narrowest slot it passes through); 0 for fewer than three points or collinear ones."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(xy) < 3:
+        return 0.0
+    try:
+        hull = xy[ConvexHull(xy).vertices]
+    except QhullError:  # collinear or repeated points: no area, so no width
+        return 0.0
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([-edges[:, 1], edges[:, 0]], 1) / np.linalg.norm(edges, axis=1)[:, None]
+    spans = hull @ normals.T
+    return float((spans.max(axis=0) - spans.min(axis=0)).min())
+
+
+def top_width(points: np.ndarray, x: Sequence[float], *, radius: float = 0.015,
+              band: float = 0.01, link: float = 0.006) -> float:
+    """The narrowest width of the top of what lies under ``x`` in the cloud ``points (N, 3)``
+    (F_S): a lower bound of how far a hand must open to close across it horizontally.
+
+    The top is the highest cloud point within ``radius`` of ``x`` horizontally; the points
+    within ``band`` of its height, linked where closer than ``link`` horizontally, form the top
+    faces seen there; the part holding the point nearest to ``x`` is the object's, and its
+    :func:`caliper_width` the result. A camera sees part of an object, so the width is at most
+    the object's. ``nan`` when no point lies within ``radius``.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    x = np.asarray(x, dtype=float).reshape(-1)[:3]
+    d = np.linalg.norm(points[:, :2] - x[:2], axis=1)
+    near = d < radius
+    if not near.any():
+        return float("nan")
+    top = points[np.abs(points[:, 2] - points[near, 2].max()) <= band]
+    pairs = cKDTree(top[:, :2]).query_pairs(link, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(top), len(top)))
+    _, label = connected_components(graph, directed=False)
+    seed = int(np.argmin(np.linalg.norm(top[:, :2] - x[:2], axis=1)))
+    return caliper_width(top[label == label[seed], :2])

@@ -337,3 +337,45 @@ def test_trained_planners_offer_their_occupancy_to_the_check(block_scene):
         CollisionCheckedPlanner(_Fixed(np.zeros((1, 7))), occupancy=True)
     with pytest.raises(ValueError, match="returned"):
         occupancy_collisions(lambda c, q: np.zeros(3), cloud, _top_down(0.15, 0.15, 0.2)[None])
+
+
+class _Listed:
+    """A planner that plans the same list every time (what the width check reorders)."""
+
+    def __init__(self, grasps, passed=None):
+        self.grasps, self.last = np.asarray(grasps, float), {}
+        if passed is not None:
+            self.last["passed"] = passed
+
+    def plan(self, points, rng):
+        return self.grasps.copy()
+
+
+def test_width_check_skips_candidates_on_tops_wider_than_the_hand():
+    from sbi_grasp.collision import MAX_TOP_WIDTH, WidthCheckedPlanner
+    from sbi_grasp.geometry import quat_from_axis_angle, quat_multiply
+
+    rng = np.random.default_rng(5)
+    wide = np.column_stack([rng.uniform(0.08, 0.165, (800, 2)), np.full(800, 0.15)])  # 8.5 cm
+    narrow = np.column_stack([rng.uniform(0.19, 0.24, (400, 2)), np.full(400, 0.12)])  # 5 cm
+    cloud = np.concatenate([wide, narrow])
+    down = np.array([1.0, 0, 0, 0])
+    side = quat_multiply(quat_from_axis_angle(np.array([0, 1.0, 0]), np.pi / 2),
+                         quat_from_axis_angle(np.array([0, 0, 1.0]), np.pi / 2))  # closes along z
+    on_wide, on_narrow = [0.12, 0.12, 0.14, *down], [0.215, 0.215, 0.11, *down]
+    planner = WidthCheckedPlanner(_Listed([on_wide, on_wide, on_narrow, on_wide]))
+    out = planner.plan(cloud, rng)
+    np.testing.assert_allclose(out, np.array([on_narrow, on_wide, on_wide, on_wide]))
+    assert planner.last["width_skipped"] == 2 and not planner.last["width_declined"]
+    assert planner.last["width_first"] <= 0.05 < MAX_TOP_WIDTH
+    # only the candidates that passed the wrapped checks are read: none of them fits
+    planner = WidthCheckedPlanner(_Listed([on_wide, on_wide, on_narrow], passed=2),
+                                  candidates="passed")
+    assert planner.plan(cloud, rng).shape == (0, 7) and planner.last["width_declined"]
+    # none passed: returned as planned; a grasp closing vertically is not across the top
+    planner = WidthCheckedPlanner(_Listed([on_wide], passed=0), candidates="passed")
+    assert len(planner.plan(cloud, rng)) == 1 and not planner.last["width_declined"]
+    planner = WidthCheckedPlanner(_Listed([[0.12, 0.12, 0.14, *side]]))
+    assert len(planner.plan(cloud, rng)) == 1 and planner.last["width_skipped"] == 0
+    with pytest.raises(ValueError, match="max_width"):
+        WidthCheckedPlanner(_Listed([on_wide]), max_width=0)

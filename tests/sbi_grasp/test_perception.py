@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -540,3 +541,61 @@ def test_point_normals_of_a_box_are_its_face_normals():
     assert np.all(np.abs(n[:400, 0]) > 0.999) and np.all(np.abs(n[400:, 1]) > 0.999)
     with pytest.raises(ValueError, match="at least 3"):
         point_normals(a[:2])
+
+
+def _top_face(rng, centre, size, yaw, n=600):
+    """Points on the horizontal square top ``size`` wide at ``centre``, turned by ``yaw``."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = rng.uniform(-size / 2, size / 2, (n, 2)) @ np.array([[c, s], [-s, c]])
+    return np.column_stack([xy + centre[:2], np.full(n, centre[2])])
+
+
+def test_caliper_and_top_width_measure_the_object_under_the_grasp():
+    from sbi_grasp.perception import caliper_width, top_width
+
+    rng = np.random.default_rng(4)
+    corners = np.array([[0, 0], [0.06, 0], [0.06, 0.09], [0, 0.09]], float)
+    c, s = np.cos(0.5), np.sin(0.5)
+    inside = np.concatenate([corners, rng.uniform(0, 1, (50, 2)) * [0.06, 0.09]])
+    assert caliper_width(inside @ np.array([[c, s], [-s, c]])) == pytest.approx(0.06, abs=1e-9)
+    assert caliper_width(np.array([[0, 0], [1, 1], [2, 2.0]])) == 0.0
+    # a wide top (8.5 cm square, 15 cm high) with a narrow, lower one 2 mm beside it and a
+    # taller narrow one 2 mm beside it on the other side
+    wide = _top_face(rng, np.array([0.15, 0.15, 0.15]), 0.085, 0.3)
+    low = _top_face(rng, np.array([0.15 + 0.0425 + 0.002 + 0.02, 0.15, 0.10]), 0.04, 0.0)
+    tall = _top_face(rng, np.array([0.15 - 0.0425 - 0.002 - 0.02, 0.15, 0.20]), 0.04, 0.0)
+    cloud = np.concatenate([wide, low, tall])
+    assert 0.080 < top_width(cloud, [0.15, 0.15, 0.16]) <= 0.085
+    for other in ([0.2145, 0.15, 0.11], [0.0855, 0.15, 0.21]):
+        assert 0.035 < top_width(cloud, other) <= 0.040  # the neighbours are not merged in
+    assert np.isnan(top_width(cloud, [0.29, 0.29, 0.1]))
+
+
+_VGN_TEST = Path("/work/shared/assets/vgn/packed/test")
+
+
+@pytest.mark.skipif(not (_VGN_TEST / "wooden_block.urdf").is_file(),
+                    reason="VGN's packed/test objects are not on this machine")
+def test_top_width_of_a_rendered_block_tells_whether_the_hand_fits(tmp_path):
+    from sbi_grasp.perception import top_width
+    from sbi_grasp.sim.assets import UrdfFolder
+    from sbi_grasp.sim.camera import CameraIntrinsics, NoNoise, render_depth, sample_viewpoint
+    from sbi_grasp.sim.scene import build_scene
+    from sbi_grasp.sim.world import World
+
+    for f in _VGN_TEST.glob("wooden_block*"):
+        (tmp_path / f.name).symlink_to(f)
+    intr = CameraIntrinsics()
+    widths = {}
+    for scale in (0.7, 0.95):  # 9.2 cm at scale 1: 6.5 and 8.8 cm, either side of the 7.4 limit
+        world = World()
+        scene = build_scene(world, UrdfFolder(tmp_path, scale=scale), np.random.default_rng(0),
+                            n_objects=1)
+        top = scene.posed_meshes()[0].bounds
+        rng = np.random.default_rng(1)
+        T = sample_viewpoint(rng)
+        cloud = point_cloud(NoNoise().apply(render_depth(world, intr, T), rng), intr.K, T, rng)
+        widths[scale] = top_width(cloud, [*top.mean(0)[:2], top[1, 2] - 0.01])
+        world.close()
+    # the camera sees part of the top, so the width is at most the true one (and not far below)
+    assert 0.055 < widths[0.7] < 0.0737 < widths[0.95] < 0.088

@@ -1,0 +1,142 @@
+"""Which objects the hand can close across at all, standing as packed scenes place them.
+
+A parallel-jaw grasp of an upright object closes across a horizontal section of it. This script
+measures, for each object of a folder, the narrowest width of such sections: the smallest
+caliper width (over all closing directions) of the object's horizontal slabs ``--slab`` high,
+the narrowest slab over its height, and the same for its top slab (where top-down grasps hold).
+At a placement scale ``s`` an object fits when ``s`` times that width leaves ``--clearance`` on
+each side of the open hand (the Panda hand's inner gap, 7.77 cm); the fraction of the set's
+scale range (VGN's packed U(0.7, 0.9)) for which it fits is the share of its placements any
+grasp across it can take. The widths are those of each slab's convex hull, so a concave object
+(a mug's handle) may fit better than listed.
+
+    python benchmarks/bench_fit.py /work/shared/assets/vgn/packed/test [--clearance 0.002]
+    python benchmarks/bench_fit.py /work/shared/assets/vgn/pile/train --heldout
+
+``--runs RUN.json...`` (``evaluate`` summaries made on that folder's objects) rebuilds each
+round's scene, looks up the scale of the object each attempt was aimed at, and splits the
+attempts (and the GSR) by whether that placement fits; an object placed twice in a round at
+scales on both sides of the limit counts as unknown.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+
+def caliper_width(xy: np.ndarray) -> float:
+    """The smallest width of the 2-D point set ``xy (N, 2)`` over all directions."""
+    from scipy.spatial import ConvexHull
+
+    hull = xy[ConvexHull(xy).vertices]
+    edges = np.roll(hull, -1, axis=0) - hull
+    normals = np.stack([-edges[:, 1], edges[:, 0]], 1) / np.linalg.norm(edges, axis=1)[:, None]
+    spans = (hull @ normals.T)
+    return float((spans.max(0) - spans.min(0)).min())
+
+
+def slab_points(mesh, z0: float, z1: float) -> np.ndarray:
+    """Points whose convex hull is that of the mesh's part between heights ``z0`` and ``z1``:
+    its vertices in the slab and its edges' crossings of the two planes."""
+    v = mesh.vertices
+    a, b = v[mesh.edges_unique[:, 0]], v[mesh.edges_unique[:, 1]]
+    out = [v[(v[:, 2] >= z0) & (v[:, 2] <= z1)]]
+    for z in (z0, z1):
+        cross = (a[:, 2] - z) * (b[:, 2] - z) < 0
+        t = (z - a[cross, 2]) / (b[cross, 2] - a[cross, 2])
+        out.append(a[cross] + t[:, None] * (b[cross] - a[cross]))
+    return np.concatenate(out)
+
+
+def slab_widths(mesh, slab: float, step: float = 0.005) -> tuple[float, float]:
+    """(narrowest slab's width, top slab's width) of an upright mesh."""
+    lo, hi = mesh.bounds[:, 2]
+    widths = []
+    for z0 in np.arange(lo, max(lo, hi - slab) + 1e-9, step):
+        xy = slab_points(mesh, z0, min(z0 + slab, hi))[:, :2]
+        if len(np.unique(np.round(xy, 6), axis=0)) >= 3:
+            widths.append(caliper_width(xy))
+    xy = slab_points(mesh, hi - slab, hi)[:, :2]
+    return min(widths), caliper_width(xy)
+
+
+def fit_share(width: float, limit: float, low: float, high: float) -> float:
+    """Share of scales U(low, high) at which ``scale * width <= limit``."""
+    return float(np.clip((limit / width - low) / (high - low), 0.0, 1.0))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("folder", help="a folder of URDFs in VGN's layout")
+    ap.add_argument("--heldout", action="store_true",
+                    help="only the committed held-out objects (of VGN's pile/train)")
+    ap.add_argument("--opening", type=float, default=0.0777, help="inner gap of the open hand (m)")
+    ap.add_argument("--clearance", type=float, default=0.002, help="room left on each side (m)")
+    ap.add_argument("--slab", type=float, default=0.02, help="height of a section (m)")
+    ap.add_argument("--runs", nargs="*", default=(), help="evaluate summaries to split")
+    args = ap.parse_args()
+    from sbi_grasp.sim.assets import UrdfFolder
+    from sbi_grasp.sim.splits import heldout_names
+
+    objects = UrdfFolder(args.folder, only=heldout_names() if args.heldout else None)
+    low, high = objects.scale_range
+    limit = args.opening - 2 * args.clearance
+    print(f"{args.folder}: scale U({low}, {high}); fits when the section is at most "
+          f"{100 * limit:.2f} cm wide ({100 * args.opening:.2f} cm opening, "
+          f"{1000 * args.clearance:.0f} mm each side)")
+    print(f"{'object':40s} {'narrowest cm':>12s} {'top cm':>7s} {'fits: any':>9s} {'top':>5s}")
+    shares, narrowest = [], {}
+    for spec in objects.objects:
+        narrow, top = slab_widths(spec.load_collision_mesh(), args.slab)
+        any_fit, top_fit = fit_share(narrow, limit, low, high), fit_share(top, limit, low, high)
+        shares.append(any_fit)
+        narrowest[spec.name] = narrow
+        print(f"{spec.name:40s} {100 * narrow:12.2f} {100 * top:7.2f} {100 * any_fit:8.0f}% "
+              f"{100 * top_fit:4.0f}%")
+    print(f"objects that fit in every placement: {sum(s == 1 for s in shares)} of {len(shares)}; "
+          f"mean share of placements that fit: {100 * np.mean(shares):.1f} %")
+    if args.runs:
+        split_runs(args.runs, objects, narrowest, limit)
+
+
+def split_runs(paths, objects, narrowest, limit) -> None:
+    """Attempts of the runs at ``paths`` by whether the placement aimed at fits the hand."""
+    import json
+    from collections import Counter
+
+    from sbi_grasp.evaluation.protocol import ClutterConfig, RoundStreams, _build
+    from sbi_grasp.sim.world import World
+
+    world, tally = World(), Counter()
+    for path in paths:
+        summary = json.loads(open(path).read())
+        c = summary["config"]
+        config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
+                               scenario=c["scenario"])
+        for row, result in summary["results"].items():
+            for seed in result["seeds"]:
+                for rnd in seed["rounds"]:
+                    scene = _build(world, objects, RoundStreams(seed["seed"], rnd["round"]).scene(),
+                                   config)
+                    fits = {}
+                    for b in scene.object_ids:
+                        spec = scene.specs[b]
+                        fits.setdefault(spec.name, set()).add(
+                            spec.scale * narrowest[spec.name] <= limit)
+                    for a in rnd["attempts"]:
+                        seen = fits.get(a.get("aimed"), {None})
+                        kind = ("unknown" if len(seen) != 1 else
+                                {True: "fits", False: "too wide", None: "unknown"}[min(seen)])
+                        tally[row, kind, a["outcome"] == "success"] += 1
+    for row in sorted({k[0] for k in tally}):
+        print(f"{row}: attempts aimed at a placement that ...")
+        for kind in ("fits", "too wide", "unknown"):
+            ok, n = tally[row, kind, True], tally[row, kind, True] + tally[row, kind, False]
+            if n:
+                print(f"  {kind:9s} {ok:5d} / {n:5d} lifted ({100 * ok / n:5.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
