@@ -25,16 +25,7 @@ import argparse
 
 import numpy as np
 
-
-def caliper_width(xy: np.ndarray) -> float:
-    """The smallest width of the 2-D point set ``xy (N, 2)`` over all directions."""
-    from scipy.spatial import ConvexHull
-
-    hull = xy[ConvexHull(xy).vertices]
-    edges = np.roll(hull, -1, axis=0) - hull
-    normals = np.stack([-edges[:, 1], edges[:, 0]], 1) / np.linalg.norm(edges, axis=1)[:, None]
-    spans = (hull @ normals.T)
-    return float((spans.max(0) - spans.min(0)).min())
+from sbi_grasp.perception import caliper_width
 
 
 def slab_points(mesh, z0: float, z1: float) -> np.ndarray:

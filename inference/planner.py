@@ -28,7 +28,7 @@ from inference.posterior import (
     sites_to_grasps,
 )
 from sbi_grasp.data.proposals import uniform_positions
-from sbi_grasp.geometry import aligned_copies, random_quat, vertical_copies
+from sbi_grasp.geometry import random_quat, vertical_copies
 
 __all__ = ["MapPlanner", "PosteriorSamplePlanner", "BestOfProposalPlanner", "HeuristicPlanner"]
 
@@ -81,13 +81,6 @@ class MapPlanner(_PosteriorPlanner):
     (:func:`sbi_grasp.geometry.vertical_copies`: same TCP, closing axis made horizontal). They
     come last in the list; a planner that reorders the candidates
     (:class:`inference.ranker.RankedCheckedPlanner`) chooses between a candidate and its copy.
-
-    ``aligned_copies`` (default ``False``) then appends a copy of every candidate so far (the
-    top-down copies included) turned about its approach to close along the normals of the
-    cloud between its fingers and centred on those points
-    (:func:`sbi_grasp.geometry.aligned_copies`, normals from
-    :func:`sbi_grasp.perception.point_normals`): a box is then held across two faces rather
-    than by its corners.
     """
 
     def __init__(self, occupancy, ratios, model: str = "packed_6dof", *,
@@ -95,11 +88,8 @@ class MapPlanner(_PosteriorPlanner):
                  proposal: str = "grid", patience: int | None = MAP_PATIENCE,
                  lr: float | dict = MAP_LR, trace_free: bool = True,
                  device: str | torch.device | None = None, name: str | None = None,
-                 vertical_copies: float = 0.0, aligned_copies: bool = False) -> None:
+                 vertical_copies: float = 0.0) -> None:
         super().__init__(occupancy, ratios, model, device)
-        if not isinstance(aligned_copies, bool):
-            raise TypeError(f"aligned_copies must be a bool, got {aligned_copies!r}")
-        self.aligned_copies = aligned_copies
         if not 0 <= vertical_copies < 90:
             raise ValueError(f"vertical_copies is an angle in [0, 90) degrees, got "
                              f"{vertical_copies}")
@@ -119,13 +109,6 @@ class MapPlanner(_PosteriorPlanner):
         if self.vertical_copies > 0:
             copies, _ = vertical_copies(grasps, np.radians(self.vertical_copies))
             res["vertical_copies"] = len(copies)
-            grasps = np.concatenate([grasps, copies])
-        if self.aligned_copies:
-            from sbi_grasp.perception import point_normals
-
-            cloud = np.asarray(points, dtype=float).reshape(-1, 3)
-            copies, _ = aligned_copies(grasps, cloud, point_normals(cloud))
-            res["aligned_copies"] = len(copies)
             grasps = np.concatenate([grasps, copies])
         return grasps
 

@@ -453,11 +453,10 @@ class _VariantPlanners:
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                  oracle_from=None, backoff=None, twin_density=None, ranker=None,
                  ranker_clearance=None, ranker_min_score=None, vertical_copies=None,
-                 aligned_copies=False, width_check=False) -> None:
+                 width_check=False) -> None:
         self.model_dir = model_dir
         self.width_check = width_check
         self.vertical_copies = vertical_copies
-        self.aligned_copies = aligned_copies
         self.ranker_min_score = ranker_min_score
         self.ranker = ranker
         self.ranker_clearance = ranker_clearance
@@ -475,8 +474,6 @@ class _VariantPlanners:
                                      oracle_from=self.oracle_from)
         if variant.rank and self.vertical_copies:
             planner.vertical_copies = float(self.vertical_copies)
-        if variant.rank and self.aligned_copies:
-            planner.aligned_copies = True
         if variant.collision_check:
             from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
 
@@ -635,11 +632,6 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "degrees of straight down also get an exactly top-down copy (same TCP, "
                    "closing axis made horizontal), and the ranker chooses among them all "
                    "(default: none)")
-@click.option("--aligned-copies", is_flag=True,
-              help="with --ranker: the MAP planners' candidates (and their top-down copies) "
-                   "also get a copy turned about the approach to close along the surface "
-                   "normals the cloud shows between the fingers, centred on those points; the "
-                   "ranker chooses among them all")
 @click.option("--width-check", is_flag=True,
               help="with --collision-check: the checked rows skip candidates whose object's "
                    "top, as the cloud shows it, is wider than the open hand (less 2 mm a "
@@ -665,8 +657,8 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
              collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
-             vertical_copies, aligned_copies, width_check, ranker_min_score, backoff, workers,
-             out, per_object) -> None:
+             vertical_copies, width_check, ranker_min_score, backoff, workers, out,
+             per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
     from sbi_grasp.evaluation import ClutterConfig, ConfigMismatchError, default_out, format_table
@@ -698,15 +690,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if vertical_copies is not None and ranker is None:
         raise click.UsageError("--vertical-copies adds candidates for --ranker to choose among, "
                                "which is not given")
-    if aligned_copies and ranker is None:
-        raise click.UsageError("--aligned-copies adds candidates for --ranker to choose among, "
-                               "which is not given")
     copyless = sorted(set(planners) & set(_RANKED) - {"map6", "map6-ref"})
-    for given, flag in ((vertical_copies is not None, "--vertical-copies"),
-                        (aligned_copies, "--aligned-copies")):
-        if given and copyless:
-            raise click.UsageError(f"{flag} adds candidates to the MAP planners (map6, "
-                                   f"map6-ref) only, not to {', '.join(copyless)}")
+    if vertical_copies is not None and copyless:
+        raise click.UsageError(f"--vertical-copies adds candidates to the MAP planners (map6, "
+                               f"map6-ref) only, not to {', '.join(copyless)}")
     if width_check and not collision_check:
         raise click.UsageError("--width-check is an option of --collision-check, which is not "
                                "given")
@@ -768,12 +755,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
             stamp["ranker"]["min_score"] = ranker_min_score
         if vertical_copies is not None:
             stamp["ranker"]["vertical_copies"] = vertical_copies
-        if aligned_copies:
-            stamp["ranker"]["aligned_copies"] = True
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker), ranker_clearance,
-                               ranker_min_score, vertical_copies, aligned_copies, width_check)
+                               ranker_min_score, vertical_copies, width_check)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

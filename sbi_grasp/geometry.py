@@ -47,7 +47,6 @@ __all__ = [
     "yaw_to_matrix",
     "yaw_to_quat",
     "vertical_copies",
-    "aligned_copies",
 ]
 
 WORKSPACE_SIZE = 0.30
@@ -305,86 +304,3 @@ def vertical_copies(h: np.ndarray, max_tilt: float) -> tuple[np.ndarray, np.ndar
     y = y / np.linalg.norm(y, axis=1, keepdims=True)
     copies = np.concatenate([h[index, :3], yaw_to_quat(np.stack([-y[:, 1], y[:, 0]], 1))], 1)
     return copies, index
-
-
-def _turn_about_z(R: np.ndarray, angle: float) -> np.ndarray:
-    """``R`` followed by a rotation of ``angle`` about its own z axis (the approach)."""
-    c, s = np.cos(angle), np.sin(angle)
-    return R @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _between_fingers(p: np.ndarray, half_width: float, half_gap: float,
-                     half_depth: float) -> np.ndarray:
-    """Mask of the points ``p`` (hand frame) in the box the open fingers enclose."""
-    return ((np.abs(p[:, 0]) <= half_width) & (np.abs(p[:, 1]) <= half_gap)
-            & (np.abs(p[:, 2]) <= half_depth))
-
-
-def aligned_copies(h: np.ndarray, points: np.ndarray, normals: np.ndarray, *,
-                   opening: float = 0.0777, finger_depth: float = 0.05,
-                   half_width: float = 0.015, margin: float = 0.003, min_points: int = 8,
-                   min_share: float = 0.25, min_turn: float = np.radians(5.0),
-                   min_shift: float = 0.002, bins: int = 36) -> tuple[np.ndarray, np.ndarray]:
-    """Copies of the grasps turned to close along the surface normals between their fingers,
-    and centred on what they hold.
-
-    For each grasp of ``h: (K, 7)`` the cloud ``points: (N, 3)`` (with unoriented unit
-    ``normals: (N, 3)``, e.g. :func:`sbi_grasp.perception.point_normals`) is read in the hand
-    frame inside the box the open fingers enclose (``opening`` wide along y, ``2 half_width``
-    across the pads, ``finger_depth`` along the approach, centred on the TCP). The normals'
-    directions across the approach, taken modulo π and weighted by their squared length in
-    that plane (faces seen edge-on by the fingers weigh most, tops facing the palm nothing),
-    are binned; every peak holding at least ``min_share`` of the weight (a box shows up to two
-    faces, so up to two peaks) gives a copy: the grasp turned about its approach axis so that its
-    closing axis lies along the peak's mean direction, then moved along the new closing axis to
-    the middle of the points between the fingers. A copy is kept when it turns by
-    ``min_turn`` or moves by ``min_shift``, holds ``min_points`` points, and those points span
-    at most ``opening - 2 margin`` along the closing axis (what fits). The approach line, depth
-    and tilt are the grasp's own (NumPy only).
-
-    Returns ``(copies (M, 7), index (M,))``: ``copies[i]`` comes from ``h[index[i]]``.
-    """
-    h = np.asarray(h, dtype=float).reshape(-1, 7)
-    points = np.asarray(points, dtype=float).reshape(-1, 3)
-    normals = np.asarray(normals, dtype=float).reshape(-1, 3)
-    if normals.shape != points.shape:
-        raise ValueError(f"normals {normals.shape} must match points {points.shape}")
-    if not (opening > 2 * margin >= 0 and finger_depth > 0 and half_width > 0 and bins >= 4):
-        raise ValueError("need opening > 2 margin >= 0, finger_depth > 0, half_width > 0 and "
-                         "bins >= 4")
-    half_gap, half_depth = opening / 2, finger_depth / 2
-    width = np.pi / bins
-    R = quat_to_matrix(h[:, 3:])
-    copies, index = [], []
-    for i in range(len(h)):
-        inside = _between_fingers((points - h[i, :3]) @ R[i], half_width, half_gap, half_depth)
-        if inside.sum() < min_points:
-            continue
-        n = normals[inside] @ R[i]
-        w = n[:, 0] ** 2 + n[:, 1] ** 2
-        if w.sum() <= 0:
-            continue
-        phi = np.arctan2(n[:, 1], n[:, 0]) % np.pi
-        hist = np.bincount(np.minimum((phi / width).astype(int), bins - 1), weights=w,
-                           minlength=bins)
-        smooth = hist + 0.5 * (np.roll(hist, 1) + np.roll(hist, -1))
-        for b in range(bins):
-            if not (smooth[b] >= smooth[b - 1] and smooth[b] > smooth[(b + 1) % bins]
-                    and smooth[b] >= min_share * w.sum()):
-                continue
-            near = np.abs((phi - (b + 0.5) * width + np.pi / 2) % np.pi - np.pi / 2) < 1.5 * width
-            theta = 0.5 * np.arctan2((w[near] * np.sin(2 * phi[near])).sum(),
-                                     (w[near] * np.cos(2 * phi[near])).sum())
-            turn = (theta + np.pi) % np.pi - np.pi / 2  # takes the closing axis y onto theta
-            Rc = _turn_about_z(R[i], turn)
-            p = (points - h[i, :3]) @ Rc
-            held = _between_fingers(p, half_width, half_gap, half_depth)
-            if held.sum() < min_points:
-                continue
-            lo, hi = p[held, 1].min(), p[held, 1].max()
-            shift = 0.5 * (lo + hi)
-            if hi - lo > opening - 2 * margin or (abs(turn) < min_turn and abs(shift) < min_shift):
-                continue
-            copies.append(np.concatenate([h[i, :3] + shift * Rc[:, 1], matrix_to_quat(Rc)]))
-            index.append(i)
-    return np.asarray(copies, dtype=float).reshape(-1, 7), np.asarray(index, dtype=np.int64)

@@ -66,7 +66,6 @@ __all__ = [
     "object_points",
     "resample_points",
     "voxel_downsample",
-    "point_normals",
     "caliper_width",
     "top_width",
     "point_cloud",
@@ -737,22 +736,6 @@ def occupancy_samples(meshes: Sequence[trimesh.Trimesh], rng: np.random.Generato
         near = np.zeros((0, 3))
     points = np.concatenate([uniform, near]).astype(np.float32)
     return points, occupancy_labels(meshes, points)
-
-
-def point_normals(points: np.ndarray, k: int = 12) -> np.ndarray:
-    """Unoriented unit normals ``(N, 3)`` of a cloud ``(N, 3)``: for each point, the direction
-    of least spread of its ``k`` nearest neighbours (itself included)."""
-    from scipy.spatial import cKDTree
-
-    points = np.asarray(points, dtype=float).reshape(-1, 3)
-    if len(points) < 3:
-        raise ValueError(f"point_normals needs at least 3 points, got {len(points)}")
-    if not (isinstance(k, int) and k >= 3):
-        raise ValueError(f"k must be an int >= 3, got {k!r}")
-    _, idx = cKDTree(points).query(points, k=min(k, len(points)))
-    nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
-    return vectors[:, :, 0]
 
 
 def caliper_width(xy: np.ndarray) -> float:

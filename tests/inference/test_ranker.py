@@ -311,29 +311,3 @@ def test_vertical_copies_join_the_candidates_the_ranker_orders(collected):
     res = CliRunner().invoke(main, ["evaluate", "--planner", "sample6", "--collision-check",
                                     "--ranker", "shipped", "--vertical-copies", "25"])
     assert res.exit_code == 2 and "not to sample6" in res.output
-
-
-def test_aligned_copies_follow_the_candidates_and_their_top_down_copies(collected):
-    from sbi_grasp.geometry import aligned_copies, vertical_copies
-    from sbi_grasp.perception import point_normals
-
-    points, trained, _ = _first_view_and_check(collected)
-    plain = MapPlanner(trained.occupancy, trained.ratios, trained.model)
-    both = MapPlanner(trained.occupancy, trained.ratios, trained.model, vertical_copies=60,
-                      aligned_copies=True)
-    a = plain.plan(points, np.random.default_rng(5))
-    b = both.plan(points, np.random.default_rng(5))
-    first = np.concatenate([a, vertical_copies(a, np.radians(60))[0]])
-    copies, _ = aligned_copies(first, points, point_normals(points))
-    np.testing.assert_allclose(b, np.concatenate([first, copies]), atol=1e-6)
-    assert both.last["aligned_copies"] == len(copies)
-    ranked = RankedCheckedPlanner(CollisionCheckedPlanner(both), trained.ratios[-1])
-    assert len(ranked.plan(points, np.random.default_rng(5))) == len(b)
-    with pytest.raises(TypeError, match="aligned_copies"):
-        MapPlanner(trained.occupancy, trained.ratios, trained.model, aligned_copies=1)
-    res = CliRunner().invoke(main, ["evaluate", "--planner", "map6", "--collision-check",
-                                    "--aligned-copies"])
-    assert res.exit_code == 2 and "--aligned-copies adds candidates for --ranker" in res.output
-    res = CliRunner().invoke(main, ["evaluate", "--planner", "best-p0", "--collision-check",
-                                    "--ranker", "shipped", "--aligned-copies"])
-    assert res.exit_code == 2 and "not to best-p0" in res.output

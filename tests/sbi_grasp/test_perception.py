@@ -528,21 +528,6 @@ def test_cloud_files_are_checked(tmp_path):
         read_depth(tmp_path / "grey.png")
 
 
-def test_point_normals_of_a_box_are_its_face_normals():
-    from sbi_grasp.perception import point_normals
-
-    rng = np.random.default_rng(3)
-    # points on two faces of a box (x = 0.04 and y = 0.04) away from their common edge
-    side, up = rng.uniform(-0.04, 0.0, (2, 400)), rng.uniform(0, 0.1, (2, 400))
-    a = np.column_stack([np.full(400, 0.04), side[0], up[0]])
-    b = np.column_stack([side[1], np.full(400, 0.04), up[1]])
-    n = point_normals(np.concatenate([a, b]))
-    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1, atol=1e-9)
-    assert np.all(np.abs(n[:400, 0]) > 0.999) and np.all(np.abs(n[400:, 1]) > 0.999)
-    with pytest.raises(ValueError, match="at least 3"):
-        point_normals(a[:2])
-
-
 def _top_face(rng, centre, size, yaw, n=600):
     """Points on the horizontal square top ``size`` wide at ``centre``, turned by ``yaw``."""
     c, s = np.cos(yaw), np.sin(yaw)
