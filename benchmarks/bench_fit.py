@@ -16,7 +16,14 @@ grasp across it can take. The widths are those of each slab's convex hull, so a 
 ``--runs RUN.json...`` (``evaluate`` summaries made on that folder's objects) rebuilds each
 round's scene, looks up the scale of the object each attempt was aimed at, and splits the
 attempts (and the GSR) by whether that placement fits; an object placed twice in a round at
-scales on both sides of the limit counts as unknown.
+scales on both sides of the limit counts as unknown. ``--replay`` replays every attempt (the
+round's scene rebuilt, the grasps before it executed as recorded; a run's grasps replay
+exactly), renders its view again and splits the attempts also by the verdict of the width check
+(``evaluate --width-check``, :class:`sbi_grasp.collision.WidthCheckedPlanner`) on that view: how
+many too-wide placements it catches, and how many fitting ones it would skip.
+
+    python benchmarks/bench_fit.py /work/shared/assets/vgn/packed/test --replay \
+        --runs runs/ev/pt_vt_s0.json
 """
 
 from __future__ import annotations
@@ -67,6 +74,9 @@ def main() -> None:
     ap.add_argument("--clearance", type=float, default=0.002, help="room left on each side (m)")
     ap.add_argument("--slab", type=float, default=0.02, help="height of a section (m)")
     ap.add_argument("--runs", nargs="*", default=(), help="evaluate summaries to split")
+    ap.add_argument("--replay", action="store_true",
+                    help="replay the runs' attempts and split them by the width check's verdict "
+                         "too (evaluate --width-check)")
     args = ap.parse_args()
     from sbi_grasp.sim.assets import UrdfFolder
     from sbi_grasp.sim.splits import heldout_names
@@ -89,44 +99,81 @@ def main() -> None:
     print(f"objects that fit in every placement: {sum(s == 1 for s in shares)} of {len(shares)}; "
           f"mean share of placements that fit: {100 * np.mean(shares):.1f} %")
     if args.runs:
-        split_runs(args.runs, objects, narrowest, limit)
+        split_runs(args.runs, objects, narrowest, limit, replay=args.replay)
 
 
-def split_runs(paths, objects, narrowest, limit) -> None:
-    """Attempts of the runs at ``paths`` by whether the placement aimed at fits the hand."""
+def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
+    """Attempts of the runs at ``paths`` by whether the placement aimed at fits the hand; with
+    ``replay``, each attempt is replayed (the round's scene, every earlier grasp executed as
+    recorded), its view rendered again and the width check's verdict taken on it."""
     import json
     from collections import Counter
 
+    from sbi_grasp.collision import WidthCheckedPlanner
     from sbi_grasp.evaluation.protocol import ClutterConfig, RoundStreams, _build
+    from sbi_grasp.geometry import pose_matrix, quat_to_matrix
+    from sbi_grasp.perception import point_cloud, top_width
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, render_depth
+    from sbi_grasp.sim.gripper import GraspSimulator
     from sbi_grasp.sim.world import World
 
-    world, tally = World(), Counter()
+    world, tally, intr = World(), Counter(), CameraIntrinsics()
+    tilt = np.sin(np.radians(WidthCheckedPlanner(None).max_closing_tilt))
     for path in paths:
         summary = json.loads(open(path).read())
         c = summary["config"]
         config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
-                               scenario=c["scenario"])
+                               scenario=c["scenario"], dynamics=c["dynamics"],
+                               allow_contact=c["allow_contact"])
+        noise = DexNoise() if c.get("depth_noise", "dex") == "dex" else NoNoise()
         for row, result in summary["results"].items():
             for seed in result["seeds"]:
                 for rnd in seed["rounds"]:
-                    scene = _build(world, objects, RoundStreams(seed["seed"], rnd["round"]).scene(),
-                                   config)
+                    streams = RoundStreams(seed["seed"], rnd["round"])
+                    scene = _build(world, objects, streams.scene(), config)
+                    dynamics = scene.use_dynamics(config.dynamics)
+                    sim = GraspSimulator(world) if replay else None
                     fits = {}
                     for b in scene.object_ids:
-                        spec = scene.specs[b]
-                        fits.setdefault(spec.name, set()).add(
-                            spec.scale * narrowest[spec.name] <= limit)
-                    for a in rnd["attempts"]:
-                        seen = fits.get(a.get("aimed"), {None})
-                        kind = ("unknown" if len(seen) != 1 else
-                                {True: "fits", False: "too wide", None: "unknown"}[min(seen)])
-                        tally[row, kind, a["outcome"] == "success"] += 1
+                        fits.setdefault(scene.specs[b].name, set()).add(
+                            scene.specs[b].scale * narrowest[scene.specs[b].name] <= limit)
+                    for k, a in enumerate(rnd["attempts"]):
+                        if a.get("grasp") is None:
+                            continue
+                        ok = a["outcome"] == "success"
+                        if not replay:
+                            seen = fits.get(a.get("aimed"), {None})
+                            kind = ("unknown" if len(seen) != 1 else
+                                    {True: "fits", False: "too wide", None: "unknown"}[min(seen)])
+                            tally[row, kind, None, ok] += 1
+                            continue
+                        g = np.asarray(a["grasp"], float)
+                        body = scene.nearest_object(g[:3])
+                        kind = ("unknown" if body is None else "fits" if scene.specs[body].scale
+                                * narrowest[scene.specs[body].name] <= limit else "too wide")
+                        cam = np.asarray(a["camera_pose"], float)
+                        T = pose_matrix(cam[:3], cam[3:])
+                        rng = streams.noise(k)
+                        cloud = point_cloud(noise.apply(render_depth(world, intr, T), rng),
+                                            intr.K, T, rng)
+                        across = abs(quat_to_matrix(g[3:])[2, 1]) <= tilt
+                        flagged = bool(across and top_width(cloud, g[:3]) > limit)
+                        tally[row, kind, flagged, ok] += 1
+                        out = sim.execute(g[None], scene.object_ids, keep_state=True,
+                                          allow_contact=config.allow_contact, **dynamics)
+                        if out.success[0]:
+                            scene.remove_object(int(out.grasped[0]))
+                        world.step(120)
     for row in sorted({k[0] for k in tally}):
         print(f"{row}: attempts aimed at a placement that ...")
         for kind in ("fits", "too wide", "unknown"):
-            ok, n = tally[row, kind, True], tally[row, kind, True] + tally[row, kind, False]
-            if n:
-                print(f"  {kind:9s} {ok:5d} / {n:5d} lifted ({100 * ok / n:5.1f} %)")
+            for flag in (None, False, True):
+                ok, n = tally[row, kind, flag, True], (tally[row, kind, flag, True]
+                                                       + tally[row, kind, flag, False])
+                if n:
+                    what = {None: "", False: ", passed by the width check",
+                            True: ", flagged by the width check"}[flag]
+                    print(f"  {kind:9s}{what:28s} {ok:5d} / {n:5d} lifted ({100 * ok / n:5.1f} %)")
 
 
 if __name__ == "__main__":
