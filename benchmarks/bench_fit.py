@@ -73,6 +73,9 @@ def main() -> None:
     ap.add_argument("--opening", type=float, default=0.0777, help="inner gap of the open hand (m)")
     ap.add_argument("--clearance", type=float, default=0.002, help="room left on each side (m)")
     ap.add_argument("--slab", type=float, default=0.02, help="height of a section (m)")
+    ap.add_argument("--scale", nargs=2, type=float, default=None, metavar=("LOW", "HIGH"),
+                    help="placement scale range (default: the set's, VGN's packed U(0.7, 0.9); "
+                         "its piles use U(0.8, 1.0))")
     ap.add_argument("--runs", nargs="*", default=(), help="evaluate summaries to split")
     ap.add_argument("--replay", action="store_true",
                     help="replay the runs' attempts and split them by the width check's verdict "
@@ -82,7 +85,7 @@ def main() -> None:
     from sbi_grasp.sim.splits import heldout_names
 
     objects = UrdfFolder(args.folder, only=heldout_names() if args.heldout else None)
-    low, high = objects.scale_range
+    low, high = objects.scale_range if args.scale is None else args.scale
     limit = args.opening - 2 * args.clearance
     print(f"{args.folder}: scale U({low}, {high}); fits when the section is at most "
           f"{100 * limit:.2f} cm wide ({100 * args.opening:.2f} cm opening, "
