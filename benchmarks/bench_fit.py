@@ -173,10 +173,11 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
             for flag in (None, False, True):
                 ok, n = tally[row, kind, flag, True], (tally[row, kind, flag, True]
                                                        + tally[row, kind, flag, False])
-                if n:
+                if n or (flag is not None and replay and kind != "unknown"):
                     what = {None: "", False: ", passed by the width check",
                             True: ", flagged by the width check"}[flag]
-                    print(f"  {kind:9s}{what:28s} {ok:5d} / {n:5d} lifted ({100 * ok / n:5.1f} %)")
+                    rate = f"({100 * ok / n:5.1f} %)" if n else ""
+                    print(f"  {kind:9s}{what:28s} {ok:5d} / {n:5d} lifted {rate}")
 
 
 if __name__ == "__main__":
