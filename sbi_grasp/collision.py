@@ -418,14 +418,17 @@ class WidthCheckedPlanner:
     For the wrapped planner's candidates in its order, the width of the top of what each one
     aims at (:func:`sbi_grasp.perception.top_width` at its TCP) is compared with
     ``max_width``; the first candidate whose object is narrow enough (or whose closing axis
-    is more than ``max_closing_tilt`` off the horizontal: it does not close across the top)
-    goes first, the skipped ones last. With ``candidates`` (a fact of the wrapped planner's
-    ``last``, e.g. ``"passed"`` of :class:`CollisionCheckedPlanner`, carried on by the ranked
-    planner: how many of its first candidates passed its checks) only those are read. When none
-    of them is narrow enough the planner declines the view and returns no grasp, which ends a
-    clutter-removal round: an object wider than the open hand in every direction cannot be
-    lifted, and the camera sees at most its width. A view with no candidate to read (none
-    planned, or none passed) is returned as planned.
+    is more than ``max_closing_tilt`` off the horizontal: it closes across a lying object's
+    thickness, not across a top) goes first, the skipped ones last. A candidate whose TCP lies
+    over a top already found too wide (within ``link`` of its points) is skipped without
+    measuring again: it aims at the same object, and the width measured from another TCP
+    differs only by what the camera shows of it. With ``candidates`` (a fact of the wrapped
+    planner's ``last``, e.g. ``"passed"`` of :class:`CollisionCheckedPlanner`, carried on by
+    the ranked planner: how many of its first candidates passed its checks) only those are
+    read. When none of them is narrow enough the planner declines the view and returns no
+    grasp, which ends a clutter-removal round: an object wider than the open hand in every
+    direction cannot be lifted, and the camera sees at most its width. A view with no
+    candidate to read (none planned, or none passed) is returned as planned.
 
     Attributes:
         last: the wrapped planner's scalar facts and ``width_first`` (the width of the first
@@ -434,7 +437,8 @@ class WidthCheckedPlanner:
     """
 
     def __init__(self, planner: Any, *, max_width: float = MAX_TOP_WIDTH,
-                 max_closing_tilt: float = 30.0, candidates: str | None = None) -> None:
+                 max_closing_tilt: float = 60.0, candidates: str | None = None,
+                 link: float = 0.006) -> None:
         if not (np.isfinite(max_width) and max_width > 0):
             raise ValueError(f"max_width must be a positive width, got {max_width}")
         if not 0 <= max_closing_tilt <= 90:
@@ -442,6 +446,7 @@ class WidthCheckedPlanner:
                              f"{max_closing_tilt}")
         self.planner, self.max_width = planner, float(max_width)
         self.max_closing_tilt, self.candidates = float(max_closing_tilt), candidates
+        self.link = float(link)
         self.name = f"{getattr(planner, 'name', type(planner).__name__)} + width check"
         self.occupancy = getattr(planner, "occupancy", None)
         self.last: dict = {}
@@ -461,13 +466,20 @@ class WidthCheckedPlanner:
             self.last.update(width_first=float("nan"), width_skipped=0, width_declined=False)
             return grasps
         across = np.abs(quat_to_matrix(grasps[:n, 3:])[:, 2, 1]) <= np.sin(
-            np.radians(self.max_closing_tilt)) if n else np.zeros(0, bool)
-        first, width = None, float("nan")
+            np.radians(self.max_closing_tilt))
+        first, width, wide = None, float("nan"), []  # wide: the tops found too wide
         for i in range(n):
-            width = top_width(points, grasps[i, :3]) if across[i] else float("nan")
-            if not width > self.max_width:  # narrow enough, unknown, or not across the top
+            if not across[i]:
+                first, width = i, float("nan")
+                break
+            if any(np.min(np.linalg.norm(top[:, :2] - grasps[i, :2], axis=1)) <= self.link
+                   for top in wide):
+                continue  # over a top already found too wide: the same object
+            width, top = top_width(points, grasps[i, :3], link=self.link, return_top=True)
+            if not width > self.max_width:  # narrow enough, or nothing seen there
                 first = i
                 break
+            wide.append(top)
         self.last.update(width_first=width if first is not None else float("nan"),
                          width_skipped=int(n if first is None else first),
                          width_declined=first is None)

@@ -757,7 +757,8 @@ def caliper_width(xy: np.ndarray) -> float:
 
 
 def top_width(points: np.ndarray, x: Sequence[float], *, radius: float = 0.015,
-              band: float = 0.01, link: float = 0.006) -> float:
+              band: float = 0.01, link: float = 0.006,
+              return_top: bool = False) -> float | tuple[float, np.ndarray]:
     """The narrowest width of the top of what lies under ``x`` in the cloud ``points (N, 3)``
     (F_S): a lower bound of how far a hand must open to close across it horizontally.
 
@@ -765,7 +766,8 @@ def top_width(points: np.ndarray, x: Sequence[float], *, radius: float = 0.015,
     within ``band`` of its height, linked where closer than ``link`` horizontally, form the top
     faces seen there; the part holding the point nearest to ``x`` is the object's, and its
     :func:`caliper_width` the result. A camera sees part of an object, so the width is at most
-    the object's. ``nan`` when no point lies within ``radius``.
+    the object's. ``nan`` when no point lies within ``radius``. ``return_top`` also returns
+    that part's points ``(M, 3)`` (none with ``nan``).
     """
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
@@ -776,11 +778,13 @@ def top_width(points: np.ndarray, x: Sequence[float], *, radius: float = 0.015,
     d = np.linalg.norm(points[:, :2] - x[:2], axis=1)
     near = d < radius
     if not near.any():
-        return float("nan")
+        return (float("nan"), points[:0]) if return_top else float("nan")
     top = points[np.abs(points[:, 2] - points[near, 2].max()) <= band]
     pairs = cKDTree(top[:, :2]).query_pairs(link, output_type="ndarray")
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
                        shape=(len(top), len(top)))
     _, label = connected_components(graph, directed=False)
     seed = int(np.argmin(np.linalg.norm(top[:, :2] - x[:2], axis=1)))
-    return caliper_width(top[label == label[seed], :2])
+    part = top[label == label[seed]]
+    width = caliper_width(part[:, :2])
+    return (width, part) if return_top else width

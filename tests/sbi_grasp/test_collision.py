@@ -363,9 +363,12 @@ def test_width_check_skips_candidates_on_tops_wider_than_the_hand():
     side = quat_multiply(quat_from_axis_angle(np.array([0, 1.0, 0]), np.pi / 2),
                          quat_from_axis_angle(np.array([0, 0, 1.0]), np.pi / 2))  # closes along z
     on_wide, on_narrow = [0.12, 0.12, 0.14, *down], [0.215, 0.215, 0.11, *down]
-    planner = WidthCheckedPlanner(_Listed([on_wide, on_wide, on_narrow, on_wide]))
+    # closing 45° off the horizontal, elsewhere over the wide top: still across it
+    tilted = [0.09, 0.15, 0.14, *quat_multiply(
+        quat_from_axis_angle(np.array([1.0, 0, 0]), np.pi / 4), down)]
+    planner = WidthCheckedPlanner(_Listed([on_wide, tilted, on_narrow, on_wide]))
     out = planner.plan(cloud, rng)
-    np.testing.assert_allclose(out, np.array([on_narrow, on_wide, on_wide, on_wide]))
+    np.testing.assert_allclose(out, np.array([on_narrow, on_wide, on_wide, tilted]), atol=1e-12)
     assert planner.last["width_skipped"] == 2 and not planner.last["width_declined"]
     assert planner.last["width_first"] <= 0.05 < MAX_TOP_WIDTH
     # only the candidates that passed the wrapped checks are read: none of them fits
