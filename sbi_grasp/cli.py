@@ -636,7 +636,8 @@ def _check_model_options(planners, model_dirs: dict) -> None:
               help="with --collision-check: the checked rows skip candidates whose object's "
                    "top, as the cloud shows it, is wider than the open hand (less 2 mm a "
                    "side) in every direction, and decline a view (ending the round) when "
-                   "every candidate that passed the check is such")
+                   "every candidate that passed the check is such (for packed scenes; in "
+                   "piles it costs DR)")
 @click.option("--ranker-min-score", type=float, default=None,
               help="with --ranker: the planner declines a view whose first choice scores "
                    "below this (or has no candidate the check passed), which ends the round, "
@@ -697,6 +698,11 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     if width_check and not collision_check:
         raise click.UsageError("--width-check is an option of --collision-check, which is not "
                                "given")
+    if width_check and scenario == "pile":
+        click.echo("warning: --width-check reads the top under a grasp as one object; in pile "
+                   "scenes touching objects' tops read as one wide top, and declined views "
+                   "leave objects on the table (BENCHMARKS.md, 'Objects wider than the hand')",
+                   err=True)
     if ranker_min_score is not None and ranker is None:
         raise click.UsageError("--ranker-min-score is a threshold on --ranker's score, which "
                                "is not given")

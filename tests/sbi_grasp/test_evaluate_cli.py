@@ -104,3 +104,12 @@ def test_checked_only_and_the_twin_rows(tmp_path):
     assert info and all(isinstance(i["chosen_twin"], bool) and i["twin_bodies"] >= 1
                         for i in info)
     assert all("chosen" not in i for i in info)  # the check's own first choice is not it
+
+
+def test_width_check_needs_the_collision_check_and_warns_in_piles(tmp_path):
+    res = _run(["--planner", "heuristic", "--width-check"])
+    assert res.exit_code == 2 and "--width-check is an option of --collision-check" in res.output
+    res = _run(["--planner", "heuristic", "--collision-check", "--width-check", "--scenario",
+                "pile", "--objects", str(tmp_path / "missing")])
+    assert "warning: --width-check" in res.output and "pile scenes" in res.output
+    assert res.exit_code != 0 and "object folder not found" in res.output
