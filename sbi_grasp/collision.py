@@ -444,6 +444,8 @@ class WidthCheckedPlanner:
         if not 0 <= max_closing_tilt <= 90:
             raise ValueError(f"max_closing_tilt is an angle in [0, 90] degrees, got "
                              f"{max_closing_tilt}")
+        if not (np.isfinite(link) and link > 0):
+            raise ValueError(f"link must be a positive distance, got {link}")
         self.planner, self.max_width = planner, float(max_width)
         self.max_closing_tilt, self.candidates = float(max_closing_tilt), candidates
         self.link = float(link)

@@ -382,3 +382,5 @@ def test_width_check_skips_candidates_on_tops_wider_than_the_hand():
     assert len(planner.plan(cloud, rng)) == 1 and planner.last["width_skipped"] == 0
     with pytest.raises(ValueError, match="max_width"):
         WidthCheckedPlanner(_Listed([on_wide]), max_width=0)
+    with pytest.raises(ValueError, match="link"):
+        WidthCheckedPlanner(_Listed([on_wide]), link=-0.01)
