@@ -15,8 +15,8 @@ grasp across it can take. The widths are those of each slab's convex hull, so a 
 
 ``--runs RUN.json...`` (``evaluate`` summaries made on that folder's objects) rebuilds each
 round's scene, looks up the scale of the object each attempt was aimed at, and splits the
-attempts (and the GSR) by whether that placement fits; an object placed twice in a round at
-scales on both sides of the limit counts as unknown. ``--replay`` replays every attempt (the
+attempts (and how many of them lifted) by whether that placement fits; an object placed twice
+in a round at scales on both sides of the limit counts as unknown. ``--replay`` replays every attempt (the
 round's scene rebuilt, the grasps before it executed as recorded; a run's grasps replay
 exactly), renders its view again and splits the attempts also by the verdict of the width check
 (``evaluate --width-check``, :class:`sbi_grasp.collision.WidthCheckedPlanner`) on that view: how
