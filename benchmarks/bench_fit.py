@@ -16,11 +16,11 @@ grasp across it can take. The widths are those of each slab's convex hull, so a 
 ``--runs RUN.json...`` (``evaluate`` summaries made on that folder's objects) rebuilds each
 round's scene, looks up the scale of the object each attempt was aimed at, and splits the
 attempts (and how many of them lifted) by whether that placement fits; an object placed twice
-in a round at scales on both sides of the limit counts as unknown. ``--replay`` replays every attempt (the
-round's scene rebuilt, the grasps before it executed as recorded; a run's grasps replay
-exactly), renders its view again and splits the attempts also by the verdict of the width check
-(``evaluate --width-check``, :class:`sbi_grasp.collision.WidthCheckedPlanner`) on that view: how
-many too-wide placements it catches, and how many fitting ones it would skip.
+in a round at scales on both sides of the limit counts as unknown. ``--replay`` replays every
+attempt (the round's scene rebuilt, the grasps before it executed as recorded; a run's grasps
+replay exactly), renders its view again and splits the attempts also by the verdict of the
+width check (``evaluate --width-check``, :class:`sbi_grasp.collision.WidthCheckedPlanner`) on
+that view: how many too-wide placements it catches, and how many fitting ones it would skip.
 
     python benchmarks/bench_fit.py /work/shared/assets/vgn/packed/test --replay \
         --runs runs/ev/pt_vt_s0.json
