@@ -19,11 +19,12 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -q
 
-# Scripts that read other runs' outputs (a required argument) are listed, not run: see their
-# docstrings for the commands.
+# Scripts that read other runs' outputs (a required or positional argument) are listed, not
+# run: see their docstrings for the commands.
 bench: $(STAMP)
 	for f in benchmarks/bench_*.py; do \
-	  if grep -q 'nargs="+"\|required=True' $$f; then echo "$$f: reads other runs' outputs, not run"; \
+	  if grep -q 'nargs="+"\|required=True\|add_argument("[a-z]' $$f; then \
+	    echo "$$f: reads other runs' outputs, not run"; \
 	  else $(BIN)/python $$f || exit 1; fi; done
 
 # The three shipped models, rebuilt from scratch (hours on 2 cores; see BENCHMARKS.md). Each

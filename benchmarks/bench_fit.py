@@ -33,6 +33,7 @@ import argparse
 import numpy as np
 
 from sbi_grasp.perception import caliper_width
+from sbi_grasp.sim.hand import PANDA_INNER_GAP
 
 
 def slab_points(mesh, z0: float, z1: float) -> np.ndarray:
@@ -70,7 +71,8 @@ def main() -> None:
     ap.add_argument("folder", help="a folder of URDFs in VGN's layout")
     ap.add_argument("--heldout", action="store_true",
                     help="only the committed held-out objects (of VGN's pile/train)")
-    ap.add_argument("--opening", type=float, default=0.0777, help="inner gap of the open hand (m)")
+    ap.add_argument("--opening", type=float, default=PANDA_INNER_GAP,
+                    help="inner gap of the open hand (m)")
     ap.add_argument("--clearance", type=float, default=0.002, help="room left on each side (m)")
     ap.add_argument("--slab", type=float, default=0.02, help="height of a section (m)")
     ap.add_argument("--scale", nargs=2, type=float, default=None, metavar=("LOW", "HIGH"),
@@ -112,8 +114,13 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
     import json
     from collections import Counter
 
-    from sbi_grasp.collision import WidthCheckedPlanner
-    from sbi_grasp.evaluation.protocol import ClutterConfig, RoundStreams, _build
+    from sbi_grasp.collision import MAX_CLOSING_TILT
+    from sbi_grasp.evaluation.protocol import (
+        ClutterConfig,
+        RoundStreams,
+        _build,
+        _execute_in_place,
+    )
     from sbi_grasp.geometry import pose_matrix, quat_to_matrix
     from sbi_grasp.perception import point_cloud, top_width
     from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, render_depth
@@ -121,7 +128,7 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
     from sbi_grasp.sim.world import World
 
     world, tally, intr = World(), Counter(), CameraIntrinsics()
-    tilt = np.sin(np.radians(WidthCheckedPlanner(None).max_closing_tilt))
+    tilt = np.sin(np.radians(MAX_CLOSING_TILT))
     for path in paths:
         summary = json.loads(open(path).read())
         c = summary["config"]
@@ -162,10 +169,10 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
                         across = abs(quat_to_matrix(g[3:])[2, 1]) <= tilt
                         flagged = bool(across and top_width(cloud, g[:3]) > limit)
                         tally[row, kind, flagged, ok] += 1
-                        out = sim.execute(g[None], scene.object_ids, keep_state=True,
-                                          allow_contact=config.allow_contact, **dynamics)
-                        if out.success[0]:
-                            scene.remove_object(int(out.grasped[0]))
+                        lifted, _, body = _execute_in_place(sim, scene, g, dynamics,
+                                                            config.allow_contact)
+                        if lifted:
+                            scene.remove_object(body)
                         world.step(120)
     for row in sorted({k[0] for k in tally}):
         print(f"{row}: attempts aimed at a placement that ...")

@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
+from sbi_grasp.sim.hand import PANDA_INNER_GAP
 
 __all__ = ["hand_boxes", "cloud_collisions", "cloud_counts", "swept_points", "occupancy_collisions",
            "backed_off", "CollisionCheckedPlanner", "OccupancyQuery"]
@@ -409,7 +410,10 @@ class CollisionCheckedPlanner:
 
 #: The widest top :class:`WidthCheckedPlanner` lets the Panda hand close across: its inner gap
 #: (0.0777 m) less 2 mm on each side.
-MAX_TOP_WIDTH = 0.0737
+MAX_TOP_WIDTH = round(PANDA_INNER_GAP - 2 * 0.002, 6)
+#: Closings further than this (degrees) off the horizontal are not checked by
+#: :class:`WidthCheckedPlanner`: they close across a lying object's thickness, not a top.
+MAX_CLOSING_TILT = 60.0
 
 
 class WidthCheckedPlanner:
@@ -437,7 +441,7 @@ class WidthCheckedPlanner:
     """
 
     def __init__(self, planner: Any, *, max_width: float = MAX_TOP_WIDTH,
-                 max_closing_tilt: float = 60.0, candidates: str | None = None,
+                 max_closing_tilt: float = MAX_CLOSING_TILT, candidates: str | None = None,
                  link: float = 0.006) -> None:
         if not (np.isfinite(max_width) and max_width > 0):
             raise ValueError(f"max_width must be a positive width, got {max_width}")

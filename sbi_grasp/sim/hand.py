@@ -39,6 +39,7 @@ __all__ = [
     "PANDA_FINGER_JOINT_Z",
     "PANDA_FINGER_LENGTH",
     "PANDA_TCP_Z",
+    "PANDA_INNER_GAP",
     "HandSpec",
     "panda_hand",
     "shipped_hand_urdf",
@@ -52,6 +53,8 @@ PANDA_FINGER_JOINT_Z = 0.0584
 PANDA_FINGER_LENGTH = 0.0538
 _MAX_OPENING = 0.08
 _FINGER_DEPTH = 0.05
+#: Inner gap of the open Panda hand's finger pads (the module notes).
+PANDA_INNER_GAP = 0.0777
 #: TCP along z of the Panda hand's link frame: the finger tips minus half the finger depth.
 PANDA_TCP_Z = PANDA_FINGER_JOINT_Z + PANDA_FINGER_LENGTH - _FINGER_DEPTH / 2
 
