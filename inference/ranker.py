@@ -344,15 +344,17 @@ class RankedCheckedPlanner:
             return grasps
         t0 = time.perf_counter()
         hits, moved = facts["collides"], facts["backoff"]
-        passed = (~hits | np.isfinite(moved))[facts["order"]]
+        passes = facts.get("passes")
+        passed = (~hits | np.isfinite(moved) if passes is None else passes)[facts["order"]]
         near = self.near(points, grasps)
         score = self.scores(points, grasps) - self.clearance_weight * np.log1p(near)
         good = np.flatnonzero(passed)
         good = good[np.argsort(-score[good], kind="stable")]
         order = np.concatenate([good, np.flatnonzero(~passed)])
         first = facts["order"][order[0]]  # the planner's index of the first choice
-        chosen = ("free" if not hits[first] else "backed_off" if np.isfinite(moved[first])
-                  else "flagged")
+        empty = facts.get("empty")
+        chosen = ("empty" if empty is not None and empty[first] else "free" if not hits[first]
+                  else "backed_off" if np.isfinite(moved[first]) else "flagged")
         self.last.update(rank_pick=int(order[0]), rank_near=int(near[order[0]]),
                          rank_score=float(score[order[0]]), rank_passed=int(len(good)),
                          rank_seconds=time.perf_counter() - t0,

@@ -453,8 +453,9 @@ class _VariantPlanners:
     def __init__(self, model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                  oracle_from=None, backoff=None, twin_density=None, ranker=None,
                  ranker_clearance=None, ranker_min_score=None, vertical_copies=None,
-                 width_check=False) -> None:
+                 width_check=False, empty_check=False) -> None:
         self.model_dir = model_dir
+        self.empty_check = empty_check
         self.width_check = width_check
         self.vertical_copies = vertical_copies
         self.ranker_min_score = ranker_min_score
@@ -475,10 +476,11 @@ class _VariantPlanners:
         if variant.rank and self.vertical_copies:
             planner.vertical_copies = float(self.vertical_copies)
         if variant.collision_check:
-            from sbi_grasp.collision import BACKOFF, CollisionCheckedPlanner
+            from sbi_grasp.collision import BACKOFF, EMPTY_POINTS, CollisionCheckedPlanner
 
             planner = CollisionCheckedPlanner(
-                planner, backoff=BACKOFF if self.backoff is None else self.backoff)
+                planner, backoff=BACKOFF if self.backoff is None else self.backoff,
+                empty_points=EMPTY_POINTS if self.empty_check else 0)
         if variant.rank:
             from inference.ranker import RankedCheckedPlanner
 
@@ -638,6 +640,10 @@ def _check_model_options(planners, model_dirs: dict) -> None:
                    "side) in every direction, and decline a view (ending the round) when "
                    "every candidate that passed the check is such (for packed scenes; in "
                    "piles it costs DR)")
+@click.option("--empty-check", is_flag=True,
+              help="with --collision-check: candidates with no cloud point between the open "
+                   "fingers (they close, as far as the camera shows, on nothing) do not pass "
+                   "the check and come last")
 @click.option("--ranker-min-score", type=float, default=None,
               help="with --ranker: the planner declines a view whose first choice scores "
                    "below this (or has no candidate the check passed), which ends the round, "
@@ -658,7 +664,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
              allow_contact, max_failures, placement_attempts, model_dir, model_dir_topdown,
              model_dir_4dof, oracle_candidates, oracle_from, require_reachability,
              collision_check, checked_only, twin_check, twin_density, ranker, ranker_clearance,
-             vertical_copies, width_check, ranker_min_score, backoff, workers, out,
+             vertical_copies, width_check, empty_check, ranker_min_score, backoff, workers, out,
              per_object) -> None:
     """Clutter removal (Table I): GSR and DR with 95 % intervals, paired against the first
     planner, and planning time (rerun the same command to resume)."""
@@ -697,6 +703,9 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
                                f"map6-ref) only, not to {', '.join(copyless)}")
     if width_check and not collision_check:
         raise click.UsageError("--width-check is an option of --collision-check, which is not "
+                               "given")
+    if empty_check and not collision_check:
+        raise click.UsageError("--empty-check is an option of --collision-check, which is not "
                                "given")
     if width_check and scenario == "pile":
         click.echo("warning: --width-check reads the top under a grasp as one object; in pile "
@@ -743,6 +752,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
             from sbi_grasp.collision import MAX_TOP_WIDTH
 
             stamp["width_check"] = {"max_width": MAX_TOP_WIDTH}
+        if empty_check:
+            from sbi_grasp.collision import EMPTY_POINTS
+
+            stamp["empty_check"] = {"min_points": EMPTY_POINTS}
     if twin_check:
         from sbi_grasp.twin import TWIN_DENSITY, TWIN_VOXEL
 
@@ -764,7 +777,7 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     out = default_out(config, stamp) if out is None else out
     factory = _VariantPlanners(model_dir, model_dir_4dof, model_dir_topdown, oracle_candidates,
                                oracle_from, backoff, twin_density, path(ranker), ranker_clearance,
-                               ranker_min_score, vertical_copies, width_check)
+                               ranker_min_score, vertical_copies, width_check, empty_check)
     try:
         summary = run(variants, config, range(first_seed, first_seed + seeds), factory, out=out,
                       stamp=stamp, workers=workers, extra={"models": stamp})

@@ -50,8 +50,9 @@ import numpy as np
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
 from sbi_grasp.sim.hand import PANDA_INNER_GAP
 
-__all__ = ["hand_boxes", "cloud_collisions", "cloud_counts", "swept_points", "occupancy_collisions",
-           "backed_off", "CollisionCheckedPlanner", "OccupancyQuery"]
+__all__ = ["hand_boxes", "cloud_collisions", "cloud_counts", "closing_region", "closing_counts",
+           "EMPTY_POINTS", "swept_points", "occupancy_collisions", "backed_off",
+           "CollisionCheckedPlanner", "OccupancyQuery"]
 
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
 OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -62,6 +63,9 @@ OCCUPANCY_THRESHOLD, OCCUPANCY_INSET, OCCUPANCY_POINTS = 0.5, 0.0, 2
 _CHUNK = 2_000_000
 #: Defaults of the back-off of flagged candidates: the longest move and its step (m).
 BACKOFF, BACKOFF_STEP = 0.03, 0.0025
+#: Cloud points between the open fingers below which a grasp is predicted to close on nothing
+#: (``CollisionCheckedPlanner(empty_points=...)``, ``evaluate --empty-check``).
+EMPTY_POINTS = 1
 
 
 def hand_boxes(urdf: str | None = None) -> np.ndarray:
@@ -132,6 +136,45 @@ def _swept_counts(points: Any, grasps: Any, boxes: np.ndarray | None, pregrasp_d
         inside = ((local[:, :, None] >= lo) & (local[:, :, None] <= hi)).all(-1).any(-1)
         count[i:i + step] = inside.sum(-1)
     return count, lowest
+
+
+def closing_region(boxes: np.ndarray | None = None) -> np.ndarray:
+    """The box ``(2, 3)`` between the open fingers' inner faces, TCP frame: what they close on.
+
+    The fingers are the boxes after the palm (:meth:`~sbi_grasp.sim.hand.HandSpec.link_boxes`
+    order), on either side of the TCP along the closing axis y; the region spans the inner faces
+    along y and the range both fingers share along x and z.
+    """
+    B = _check_boxes(boxes)
+    fingers = B[1:]
+    left, right = fingers[fingers[:, 1, 1] <= 0], fingers[fingers[:, 0, 1] >= 0]
+    if len(fingers) != 2 or len(left) != 1 or len(right) != 1:
+        raise ValueError("the hand's boxes must be the palm and two fingers on either side of "
+                         f"the TCP along y, got {len(B)} boxes")
+    lo = np.maximum(left[0, 0], right[0, 0])
+    hi = np.minimum(left[0, 1], right[0, 1])
+    lo[1], hi[1] = left[0, 1, 1], right[0, 0, 1]
+    if not (hi > lo).all():
+        raise ValueError("the fingers share no range along x or z: no closing region")
+    return np.stack([lo, hi])
+
+
+def closing_counts(points: Any, grasps: Any, boxes: np.ndarray | None = None) -> np.ndarray:
+    """How many cloud points lie between each grasp's open fingers (:func:`closing_region`).
+
+    A grasp with none there closes, as far as the camera shows, on nothing (the outcome
+    ``empty``). Returns ``(N,)`` ints.
+    """
+    P, h = _check_cloud_and_grasps(points, grasps)
+    lo, hi = closing_region(boxes)
+    q = h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True)
+    x, R = h[:, :3], quat_to_matrix(q)
+    count = np.zeros(len(h), dtype=np.int64)
+    step = max(1, _CHUNK // max(1, len(P)))
+    for i in range(0, len(h), step):
+        local = np.einsum("nji,nmj->nmi", R[i:i + step], P[None] - x[i:i + step, None])
+        count[i:i + step] = ((local >= lo) & (local <= hi)).all(-1).sum(-1)
+    return count
 
 
 def backed_off(grasps: Any, distances: Any) -> np.ndarray:
@@ -263,6 +306,10 @@ class CollisionCheckedPlanner:
             ``min_points``, ``inset`` and ``spacing`` of :func:`occupancy_collisions`.
         backoff, backoff_step: the longest move of a flagged candidate back along its
             approach axis and its step (module notes); ``backoff=0`` only reorders.
+        empty_points: with a positive value, candidates (after any back-off) with fewer cloud
+            points than this between the open fingers (:func:`closing_counts`) are predicted
+            to close on nothing: they do not pass and come last; 0 (the default) leaves them
+            be.
 
     Attributes:
         last: of the last plan, ``collides`` (bool per candidate, in the planner's order, as
@@ -271,9 +318,12 @@ class CollisionCheckedPlanner:
             freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
             as planned), ``backed_off`` (flagged ones a back-off freed), ``passed`` (the two
             together: the first ``passed`` returned candidates), ``chosen``, what the
-            first returned candidate is (``"free"``, ``"backed_off"`` or ``"flagged"``), and
-            ``chosen_backoff``, how far it was moved (``None`` when flagged), and ``order``,
-            the planner's index of each returned candidate.
+            first returned candidate is (``"free"``, ``"backed_off"``, ``"flagged"`` or
+            ``"empty"``), ``chosen_backoff``, how far it was moved (``None`` when flagged),
+            ``order``, the planner's index of each returned candidate, ``empty`` (bool
+            per candidate, in the planner's order, after any back-off; ``None`` without
+            ``empty_points``) and ``passes`` (bool per candidate, in the planner's order:
+            predicted free, or freed by a back-off, and not empty).
     """
 
     def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
@@ -281,13 +331,16 @@ class CollisionCheckedPlanner:
                  occupancy_threshold: float = OCCUPANCY_THRESHOLD,
                  occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
                  spacing: float = 0.01, backoff: float = BACKOFF,
-                 backoff_step: float = BACKOFF_STEP) -> None:
+                 backoff_step: float = BACKOFF_STEP, empty_points: int = 0) -> None:
         if not (np.isfinite(backoff) and backoff >= 0):
             raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
         if not (np.isfinite(backoff_step) and backoff_step > 0):
             raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
+        if isinstance(empty_points, bool) or not isinstance(empty_points, int) or empty_points < 0:
+            raise ValueError(f"empty_points must be a non-negative int, got {empty_points!r}")
         self.planner = planner
         self.boxes = hand_boxes(urdf)
+        self.empty_points = empty_points
         self.min_points = min_points
         if occupancy is None:
             occupancy = getattr(planner, "occupancy_probability", None)
@@ -324,13 +377,19 @@ class CollisionCheckedPlanner:
             out[flagged[found]] = fixed[found]
             moved[flagged] = dist
         repaired = hits & np.isfinite(moved)
+        empty = (closing_counts(points, out, self.boxes) < self.empty_points
+                 if self.empty_points else np.zeros(len(out), dtype=bool))
+        free, repaired = ~hits & ~empty, repaired & ~empty
         rep = np.flatnonzero(repaired)
         rep = rep[np.argsort(moved[rep], kind="stable")]  # the shortest move first
-        order = np.concatenate([np.flatnonzero(~hits), rep, np.flatnonzero(hits & ~repaired)])
-        chosen = ("free" if not hits.all() else "backed_off" if repaired.any() else "flagged")
+        order = np.concatenate([np.flatnonzero(free), rep,
+                                np.flatnonzero(hits & ~repaired & ~empty), np.flatnonzero(empty)])
+        chosen = ("free" if free.any() else "backed_off" if repaired.any() else
+                  "flagged" if not empty.all() else "empty")
         self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
-                     "first_choice_free": not bool(hits[0]), "free": int((~hits).sum()),
-                     "backed_off": int(repaired.sum()), "passed": int((~hits | repaired).sum()),
+                     "empty": empty if self.empty_points else None, "passes": free | repaired,
+                     "first_choice_free": not bool(hits[0]), "free": int(free.sum()),
+                     "backed_off": int(repaired.sum()), "passed": int((free | repaired).sum()),
                      "chosen": chosen,
                      "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
                                         else None),

@@ -49,7 +49,8 @@ from sbi_grasp.sim.scene import DYNAMICS, SCENARIOS, check_dynamics, check_scena
 
 __all__ = ["Planner", "TrialPlanner", "FunctionPlanner", "ClutterConfig", "AttemptRecord",
            "RoundRecord", "SeedResult", "RoundStreams", "summarize_rounds", "run_round",
-           "clutter_removal", "STOP_REASONS", "SCENARIOS", "DYNAMICS", "PLANNER_ERROR"]
+           "clutter_removal", "replay_run", "ReplayedAttempt", "STOP_REASONS", "SCENARIOS",
+           "DYNAMICS", "PLANNER_ERROR"]
 
 STOP_REASONS = ("cleared", "empty_cloud", "no_grasp", "failures", "max_attempts")
 #: Outcome of an attempt whose planner raised.
@@ -413,6 +414,87 @@ def _execute_in_place(sim, scene, grasp: np.ndarray, dynamics: dict[str, float],
     out = sim.execute(grasp[None], scene.object_ids, keep_state=True,
                       allow_contact=allow_contact, **dynamics)
     return bool(out.success[0]), REASONS[int(out.reason[0])], int(out.grasped[0])
+
+
+@dataclass
+class ReplayedAttempt:
+    """One attempt of a stored run, rebuilt: the world as it was when the attempt planned.
+
+    Attributes:
+        row: the run's row (variant key). seed, round, index: which attempt.
+        attempt: the stored attempt (``grasp``, ``outcome``, ``reason``, ``aimed``, …).
+        scene: the rebuilt scene, before the attempt's grasp.
+        points: the view's cloud, rendered again from the stored camera pose with the
+            round's depth-noise stream.
+    """
+
+    row: str
+    seed: int
+    round: int
+    index: int
+    attempt: dict
+    scene: Any
+    points: np.ndarray
+
+
+def replay_run(summary: dict, objects=None, *, settle_steps: int = 120):
+    """Rebuild every attempt of a stored ``evaluate`` summary, in order (a generator).
+
+    Each round's scene is built again from its stream, and for each recorded attempt the view
+    is rendered again and yielded as a :class:`ReplayedAttempt`; when the consumer asks for
+    the next one, the recorded grasp is executed as the protocol executes it (the lifted object
+    removed, the rest settled), so the next attempt sees the world it saw in the run. The
+    replay is exact as long as the simulator is (the same build, the same machine): a replayed
+    outcome that differs from the recorded one is counted in the generator's return value.
+
+    Args:
+        summary: the JSON of ``sbi-grasp evaluate --out``, loaded.
+        objects: the object set (default: the run's ``config.objects`` and ``split``).
+        settle_steps: physics steps after each attempt (as :func:`run_round`).
+    """
+    from sbi_grasp.geometry import pose_matrix
+    from sbi_grasp.perception import point_cloud
+    from sbi_grasp.sim.assets import object_set
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, render_depth
+    from sbi_grasp.sim.gripper import GraspSimulator
+    from sbi_grasp.sim.world import World
+
+    c = summary["config"]
+    config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
+                           scenario=c.get("scenario", "packed"),
+                           dynamics=c.get("dynamics", "vgn"),
+                           allow_contact=c.get("allow_contact", False))
+    if objects is None:
+        objects = object_set(c["objects"], split=c.get("split", "test"))
+    noise = DexNoise() if c.get("depth_noise", "dex") == "dex" else NoNoise()
+    intr, differ = CameraIntrinsics(), 0
+    with World() as world:
+        for row, result in summary["results"].items():
+            for seed in result["seeds"]:
+                for rnd in seed["rounds"]:
+                    streams = RoundStreams(seed["seed"], rnd["round"])
+                    scene = _build(world, objects, streams.scene(), config)
+                    dynamics = scene.use_dynamics(config.dynamics)
+                    sim = GraspSimulator(world)  # after the build, which resets the world
+                    for k, a in enumerate(rnd["attempts"]):
+                        _drop_fallen(scene)
+                        if a.get("grasp") is None:
+                            continue
+                        cam = np.asarray(a["camera_pose"], float)
+                        T = pose_matrix(cam[:3], cam[3:])
+                        rng = streams.noise(k)
+                        points = point_cloud(noise.apply(render_depth(world, intr, T), rng),
+                                             intr.K, T, rng)
+                        yield ReplayedAttempt(row, int(seed["seed"]), int(rnd["round"]), k, a,
+                                              scene, points)
+                        lifted, _, body = _execute_in_place(
+                            sim, scene, np.asarray(a["grasp"], float), dynamics,
+                            config.allow_contact)
+                        differ += lifted != (a["outcome"] == "success")
+                        if lifted:
+                            scene.remove_object(body)
+                        world.step(settle_steps)
+    return differ
 
 
 def clutter_removal(planner: Planner, config: ClutterConfig, seed: int = 0, *,
