@@ -384,3 +384,71 @@ def test_width_check_skips_candidates_on_tops_wider_than_the_hand():
         WidthCheckedPlanner(_Listed([on_wide]), max_width=0)
     with pytest.raises(ValueError, match="link"):
         WidthCheckedPlanner(_Listed([on_wide]), link=-0.01)
+
+
+# ---------------------------------------------------------------------------- the empty check
+
+
+def test_closing_region_spans_the_open_fingers_inner_faces():
+    from sbi_grasp.collision import closing_region
+    from sbi_grasp.sim.hand import PANDA_INNER_GAP
+
+    boxes = hand_boxes()
+    lo, hi = closing_region(boxes)
+    # along the closing axis: the inner gap, centred on the TCP (pybullet's ~1 mm margins)
+    np.testing.assert_allclose([lo[1], hi[1]], [-PANDA_INNER_GAP / 2, PANDA_INNER_GAP / 2],
+                               atol=0.0015)
+    # along x and z: the range both fingers cover
+    np.testing.assert_allclose([lo[0], hi[0], lo[2], hi[2]],
+                               [boxes[1:, 0, 0].max(), boxes[1:, 1, 0].min(),
+                                boxes[1:, 0, 2].max(), boxes[1:, 1, 2].min()])
+    with pytest.raises(ValueError, match="two fingers"):
+        closing_region(boxes[:2])
+    with pytest.raises(ValueError, match="two fingers"):
+        closing_region(boxes[[0, 1, 1]])
+
+
+def test_empty_grasps_are_those_with_no_points_between_the_fingers(block_scene):
+    from sbi_grasp.collision import closing_counts
+
+    world, block, cloud = block_scene
+    top = TABLE_HEIGHT + 2 * HALF[2]
+    grasps = np.stack([
+        _top_down(0.15, 0.15, top - 0.02),          # straddles the block
+        _top_down(0.25, 0.25, TABLE_HEIGHT + 0.04),  # free air beside it
+        _top_down(0.15 + 0.025, 0.15, top - 0.02),  # the fingers' edge over the block's edge
+        _top_down(0.15 + 0.04, 0.15, top - 0.02),   # the fingers pass beside the block
+    ])
+    assert not cloud_collisions(cloud, grasps).any()  # all four are free approaches
+    counts = closing_counts(cloud, grasps)
+    assert counts[0] > counts[2] > 0 and counts[1] == counts[3] == 0
+    sim = GraspSimulator(world)
+    out = sim.execute(grasps, [block], finger_force=20.0, lateral_friction=1.0,
+                      spinning_friction=1.0)
+    reasons = [REASONS[r] for r in out.reason]
+    assert reasons[1] == reasons[3] == "empty"
+    assert reasons[0] != "empty" and reasons[2] != "empty"
+
+
+def test_checked_planner_puts_empty_candidates_last(block_scene):
+    _, _, cloud = block_scene
+    top = TABLE_HEIGHT + 2 * HALF[2]
+    ranked = np.stack([_top_down(0.25, 0.25, TABLE_HEIGHT + 0.04),  # free, empty
+                       _top_down(0.15, 0.195, top - 0.02),          # collides
+                       _top_down(0.15, 0.15, top - 0.02)])          # free, on the block
+    rng = np.random.default_rng(0)
+    plain = CollisionCheckedPlanner(_Fixed(ranked), backoff=0.0)
+    np.testing.assert_array_equal(plain.plan(cloud, rng), ranked[[0, 2, 1]])
+    assert plain.last["empty"] is None and plain.last["passed"] == 2
+    checked = CollisionCheckedPlanner(_Fixed(ranked), backoff=0.0, empty_points=1)
+    np.testing.assert_array_equal(checked.plan(cloud, rng), ranked[[2, 1, 0]])
+    np.testing.assert_array_equal(checked.last["empty"], [True, False, False])
+    np.testing.assert_array_equal(checked.last["passes"], [False, False, True])
+    assert checked.last["passed"] == checked.last["free"] == 1
+    assert checked.last["chosen"] == "free"
+    only_empty = CollisionCheckedPlanner(_Fixed(ranked[:1]), empty_points=1)
+    only_empty.plan(cloud, rng)
+    assert only_empty.last["chosen"] == "empty" and only_empty.last["passed"] == 0
+    for bad in (-1, True, 1.5):
+        with pytest.raises(ValueError, match="empty_points"):
+            CollisionCheckedPlanner(_Fixed(ranked), empty_points=bad)

@@ -113,3 +113,17 @@ def test_width_check_needs_the_collision_check_and_warns_in_piles(tmp_path):
                 "pile", "--objects", str(tmp_path / "missing")])
     assert "warning: --width-check" in res.output and "pile scenes" in res.output
     assert res.exit_code != 0 and "object folder not found" in res.output
+
+
+def test_empty_check_needs_the_collision_check_and_is_stamped(tmp_path):
+    res = _run(["--planner", "heuristic", "--empty-check"])
+    assert res.exit_code == 2 and "--empty-check is an option of --collision-check" in res.output
+    out = tmp_path / "eval.json"
+    res = _run(["--planner", "heuristic", "--collision-check", "--checked-only", "--empty-check",
+                "--rounds", "1", "--n-objects", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(out.read_text())
+    assert summary["models"]["empty_check"] == {"min_points": 1}
+    info = [a["info"] for r in summary["results"]["heuristic+cc"]["seeds"][0]["rounds"]
+            for a in r["attempts"]]
+    assert info and all(i["passed"] <= i["free"] + i["backed_off"] for i in info)

@@ -286,3 +286,27 @@ def test_the_oracle_tries_a_given_planners_candidates_first():
     np.testing.assert_array_equal(out[0], np.concatenate(tried)[5])
     assert oracle.last_info == {"tried": 6, "found": True} and len(out) == 12
     assert [len(t) for t in tried] == [4, 8]
+
+
+def test_a_stored_run_replays_to_the_same_views_and_outcomes(tmp_path):
+    from sbi_grasp.evaluation.protocol import replay_run
+
+    cfg = ClutterConfig(n_objects=3, rounds=3, placement_attempts=50)
+    summary = run_evaluation([Variant("heuristic", "heuristic")], cfg, [4],
+                             _heuristic_factory([]), out=tmp_path / "run.json", progress=False)
+    summary = json.loads((tmp_path / "run.json").read_text())  # as a user reloads it
+    recorded = [a for r in summary["results"]["heuristic"]["seeds"][0]["rounds"]
+                for a in r["attempts"]]
+    assert len(recorded) >= 3
+    seen, differ = [], []
+
+    def returning(gen):
+        differ.append((yield from gen))
+
+    for rep in returning(replay_run(summary)):
+        assert rep.row == "heuristic" and rep.seed == 4 and rep.attempt == recorded[len(seen)]
+        # the same view: the deterministic heuristic plans the recorded grasp from it again
+        np.testing.assert_allclose(top_down_candidates(rep.points)[0], rep.attempt["grasp"],
+                                   atol=1e-9)
+        seen.append(rep.index)
+    assert len(seen) == len(recorded) and differ == [0]
