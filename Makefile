@@ -30,15 +30,16 @@ bench: $(STAMP)
 # The three shipped models, rebuilt from scratch (hours on 2 cores; see BENCHMARKS.md). Each
 # `train` is resumable: rerun `make models` after a kill and it goes on from the last finished
 # step. Inputs: VGN's pile/train object set (a named data set, $(VGN)/pile; its `train` split
-# leaves out the 38 committed held-out objects, sbi_grasp/assets/splits/pile_heldout.txt) in
-# packed and pile scenes alternately (--scenario mixed), and this repository. The 6-DoF run's
-# occupancy network is reused by the other two (the paper trains it once).
+# leaves out the 38 committed held-out objects, sbi_grasp/assets/splits/pile_heldout.txt) and
+# this repository. The two 6-DoF models train in packed and pile scenes alternately (--scenario
+# mixed); the 4-DoF top-down model, the paper's model of packed scenes, in packed scenes. The
+# 6-DoF run's occupancy network is reused by the other two (the paper trains it once).
 VGN ?= ../shared/assets/vgn
 MODELS_RUNS ?= runs/models
 MODELS_OBJECTS ?= $(VGN)/pile
 SHIPPED := sbi_grasp/assets/models
-TRAIN = $(BIN)/sbi-grasp train --preset default --objects $(MODELS_OBJECTS) --scenario mixed \
-	--workers 2
+TRAIN_ANY = $(BIN)/sbi-grasp train --preset default --objects $(MODELS_OBJECTS) --workers 2
+TRAIN = $(TRAIN_ANY) --scenario mixed
 EXPORT = $(BIN)/python -c 'import sys; from inference.models_store import export_run; \
 	export_run(sys.argv[1], sys.argv[2], {"trained_with": sys.argv[3]})'
 
@@ -48,11 +49,10 @@ models: $(STAMP)
 	$(TRAIN) --rounds 1 --model packed_6dof_topdown --run-dir $(MODELS_RUNS)/packed_6dof_topdown \
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
 	$(EXPORT) $(MODELS_RUNS)/packed_6dof_topdown $(SHIPPED)/packed_6dof_topdown "make models"
-	$(TRAIN) --rounds 1 --model topdown_4dof --run-dir $(MODELS_RUNS)/topdown_4dof \
+	$(TRAIN_ANY) --scenario packed --rounds 1 --model topdown_4dof \
+		--run-dir $(MODELS_RUNS)/topdown_4dof_packed \
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
-	# not exported into $(SHIPPED): this 4-DoF model plans worse on packed/test than the shipped
-	# packed/train one (BENCHMARKS.md, "The rebuilt models"); plan with it via --model-dir
-	$(EXPORT) $(MODELS_RUNS)/topdown_4dof $(MODELS_RUNS)/export/topdown_4dof "make models"
+	$(EXPORT) $(MODELS_RUNS)/topdown_4dof_packed $(SHIPPED)/topdown_4dof "make models"
 
 # The ranking ensemble of `evaluate --ranker` (inference/ranker.py): the shipped 6-DoF planner's
 # checked candidates labelled by the simulator on pile/train's training split, packed and pile

@@ -115,65 +115,46 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
     from collections import Counter
 
     from sbi_grasp.collision import MAX_CLOSING_TILT
-    from sbi_grasp.evaluation.protocol import (
-        ClutterConfig,
-        RoundStreams,
-        _build,
-        _execute_in_place,
-    )
-    from sbi_grasp.geometry import pose_matrix, quat_to_matrix
-    from sbi_grasp.perception import point_cloud, top_width
-    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, render_depth
-    from sbi_grasp.sim.gripper import GraspSimulator
+    from sbi_grasp.evaluation.protocol import ClutterConfig, RoundStreams, _build, replay_run
+    from sbi_grasp.geometry import quat_to_matrix
+    from sbi_grasp.perception import top_width
     from sbi_grasp.sim.world import World
 
-    world, tally, intr = World(), Counter(), CameraIntrinsics()
+    tally = Counter()
     tilt = np.sin(np.radians(MAX_CLOSING_TILT))
+
+    def kind_of(scene, body) -> str:
+        return ("unknown" if body is None else "fits" if scene.specs[body].scale
+                * narrowest[scene.specs[body].name] <= limit else "too wide")
+
     for path in paths:
         summary = json.loads(open(path).read())
+        if replay:
+            for rep in replay_run(summary, objects):
+                a, g = rep.attempt, np.asarray(rep.attempt["grasp"], float)
+                across = abs(quat_to_matrix(g[3:])[2, 1]) <= tilt
+                flagged = bool(across and top_width(rep.points, g[:3]) > limit)
+                kind = kind_of(rep.scene, rep.scene.nearest_object(g[:3]))
+                tally[rep.row, kind, flagged, a["outcome"] == "success"] += 1
+            continue
         c = summary["config"]
         config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
-                               scenario=c["scenario"], dynamics=c["dynamics"],
-                               allow_contact=c["allow_contact"])
-        noise = DexNoise() if c.get("depth_noise", "dex") == "dex" else NoNoise()
-        for row, result in summary["results"].items():
-            for seed in result["seeds"]:
-                for rnd in seed["rounds"]:
-                    streams = RoundStreams(seed["seed"], rnd["round"])
-                    scene = _build(world, objects, streams.scene(), config)
-                    dynamics = scene.use_dynamics(config.dynamics)
-                    sim = GraspSimulator(world) if replay else None
-                    fits = {}
-                    for b in scene.object_ids:
-                        fits.setdefault(scene.specs[b].name, set()).add(
-                            scene.specs[b].scale * narrowest[scene.specs[b].name] <= limit)
-                    for k, a in enumerate(rnd["attempts"]):
-                        if a.get("grasp") is None:
-                            continue
-                        ok = a["outcome"] == "success"
-                        if not replay:
-                            seen = fits.get(a.get("aimed"), {None})
-                            kind = ("unknown" if len(seen) != 1 else
-                                    {True: "fits", False: "too wide", None: "unknown"}[min(seen)])
-                            tally[row, kind, None, ok] += 1
-                            continue
-                        g = np.asarray(a["grasp"], float)
-                        body = scene.nearest_object(g[:3])
-                        kind = ("unknown" if body is None else "fits" if scene.specs[body].scale
-                                * narrowest[scene.specs[body].name] <= limit else "too wide")
-                        cam = np.asarray(a["camera_pose"], float)
-                        T = pose_matrix(cam[:3], cam[3:])
-                        rng = streams.noise(k)
-                        cloud = point_cloud(noise.apply(render_depth(world, intr, T), rng),
-                                            intr.K, T, rng)
-                        across = abs(quat_to_matrix(g[3:])[2, 1]) <= tilt
-                        flagged = bool(across and top_width(cloud, g[:3]) > limit)
-                        tally[row, kind, flagged, ok] += 1
-                        lifted, _, body = _execute_in_place(sim, scene, g, dynamics,
-                                                            config.allow_contact)
-                        if lifted:
-                            scene.remove_object(body)
-                        world.step(120)
+                               scenario=c["scenario"])
+        with World() as world:
+            for row, result in summary["results"].items():
+                for seed in result["seeds"]:
+                    for rnd in seed["rounds"]:
+                        scene = _build(world, objects, RoundStreams(seed["seed"], rnd["round"])
+                                       .scene(), config)
+                        fits = {}
+                        for b in scene.object_ids:
+                            fits.setdefault(scene.specs[b].name, set()).add(kind_of(scene, b))
+                        for a in rnd["attempts"]:
+                            if a.get("grasp") is None:
+                                continue
+                            seen = fits.get(a.get("aimed"), {"unknown"})
+                            kind = "unknown" if len(seen) != 1 else next(iter(seen))
+                            tally[row, kind, None, a["outcome"] == "success"] += 1
     for row in sorted({k[0] for k in tally}):
         print(f"{row}: attempts aimed at a placement that ...")
         for kind in ("fits", "too wide", "unknown"):

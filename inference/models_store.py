@@ -97,7 +97,8 @@ def _portable_input(value: str | None, run_dir: Path) -> str | None:
     """An input path as a name that means the same on another machine.
 
     A VGN object set (``.../vgn/packed``) becomes ``vgn/packed``; a path inside the run
-    directory becomes ``<run>/...``; anything else is kept as given.
+    directory becomes ``<run>/...``, one elsewhere in the repository a path relative to its
+    root (``runs/models/...``, ``sbi_grasp/assets/...``); anything else is kept as given.
     """
     if value is None:
         return None
@@ -105,10 +106,12 @@ def _portable_input(value: str | None, run_dir: Path) -> str | None:
     parts = path.parts
     if "vgn" in parts:
         return "/".join(parts[parts.index("vgn"):])
-    try:
-        return "<run>/" + str(path.resolve().relative_to(run_dir.resolve()))
-    except ValueError:
-        return value
+    for root, prefix in ((run_dir, "<run>/"), (Path(__file__).resolve().parents[1], "")):
+        try:
+            return prefix + str(path.resolve().relative_to(root.resolve()))
+        except ValueError:
+            continue
+    return value
 
 
 def model_networks_to_run(model_dir: str | Path, run_dir: str | Path, rounds: int) -> Path:

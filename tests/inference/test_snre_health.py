@@ -149,6 +149,22 @@ def test_export_records_the_networks_and_no_machine_paths(smoke_run, tmp_path):
     assert np.isfinite(info["table_ii"]["p1"])
 
 
+def test_input_paths_are_recorded_as_names_that_travel(tmp_path):
+    from pathlib import Path
+
+    import inference
+    from inference.models_store import _portable_input
+
+    repo = Path(inference.__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    assert _portable_input("/somewhere/assets/vgn/pile", run) == "vgn/pile"
+    assert _portable_input(str(run / "occupancy" / "net.pt"), run) == "<run>/occupancy/net.pt"
+    shipped = repo / "sbi_grasp" / "assets" / "models" / "packed_6dof" / "occupancy.pt"
+    assert _portable_input(str(shipped), run) == "sbi_grasp/assets/models/packed_6dof/occupancy.pt"
+    assert _portable_input(str(tmp_path / "other.pt"), run) == str(tmp_path / "other.pt")
+    assert _portable_input(None, run) is None
+
+
 def test_split_r_hat_is_arviz_rhat():
     from arviz_stats.base import array_stats
 
