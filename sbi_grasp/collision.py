@@ -17,6 +17,11 @@ grasp ``h = (x, q)`` is predicted to collide when
 a hand that passes the check still passes close to (:class:`inference.ranker.RankedCheckedPlanner`
 weighs it against its ranker).
 
+What closes on nothing can be predicted the same way: the box between the open fingers'
+inner faces (:func:`closing_region`) is what they close on, and a grasp with no cloud point in
+it (:func:`closing_counts`) closes, as far as the camera shows, on nothing (the outcome
+``empty``). :class:`CollisionCheckedPlanner` fails such candidates when given ``empty_points``.
+
 What the camera did not see (the far side of objects, objects behind others) is not in the
 cloud. The occupancy network completes the shapes from the cloud (it is what p(o | h, P) reads),
 so :func:`occupancy_collisions` tests the swept volume against it too: the swept boxes are
