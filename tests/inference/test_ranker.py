@@ -311,3 +311,33 @@ def test_vertical_copies_join_the_candidates_the_ranker_orders(collected):
     res = CliRunner().invoke(main, ["evaluate", "--planner", "sample6", "--collision-check",
                                     "--ranker", "shipped", "--vertical-copies", "25"])
     assert res.exit_code == 2 and "not to sample6" in res.output
+
+
+def test_the_ranked_planner_leaves_empty_candidates_out_of_the_passed(collected):
+    from sbi_grasp.collision import closing_counts
+    from sbi_grasp.geometry import TOP_DOWN
+
+    points, trained, _ = _first_view_and_check(collected)
+    inner = MapPlanner(trained.occupancy, trained.ratios, trained.model)
+    air = np.array([[x, 0.15, 0.28, *TOP_DOWN] for x in (0.1, 0.15, 0.2)])  # free, empty
+
+    class _PlusAir:
+        """The MAP planner's candidates, then three top-down grasps in free air."""
+
+        name, occupancy = "map6 + air", inner.occupancy
+
+        def plan(self, p, rng):
+            return np.concatenate([inner.plan(p, rng), air])
+
+        def encoded(self, p):
+            return inner.encoded(p)
+
+    check = CollisionCheckedPlanner(_PlusAir(), empty_points=1)
+    planner = RankedCheckedPlanner(check, trained.ratios[-1])
+    out = planner.plan(points, np.random.default_rng(3))
+    assert check.last["empty"][-3:].all() and not check.last["collides"][-3:].any()
+    n = planner.last["rank_passed"]
+    assert n == check.last["passed"] >= 1
+    assert closing_counts(points, out[:n]).min() >= 1  # no empty one among the ranked
+    assert all((out[n:] == a).all(1).any() for a in air)  # the free-air ones after them
+    assert planner.last["chosen"] != "empty"
