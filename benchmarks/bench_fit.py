@@ -137,9 +137,7 @@ def split_runs(paths, objects, narrowest, limit, replay: bool = False) -> None:
                 kind = kind_of(rep.scene, rep.scene.nearest_object(g[:3]))
                 tally[rep.row, kind, flagged, a["outcome"] == "success"] += 1
             continue
-        c = summary["config"]
-        config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
-                               scenario=c["scenario"])
+        config = ClutterConfig.from_dict(summary["config"])
         with World() as world:
             for row, result in summary["results"].items():
                 for seed in result["seeds"]:

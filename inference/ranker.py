@@ -344,8 +344,7 @@ class RankedCheckedPlanner:
             return grasps
         t0 = time.perf_counter()
         hits, moved = facts["collides"], facts["backoff"]
-        passes = facts.get("passes")
-        passed = (~hits | np.isfinite(moved) if passes is None else passes)[facts["order"]]
+        passed = facts["passes"][facts["order"]]
         near = self.near(points, grasps)
         score = self.scores(points, grasps) - self.clearance_weight * np.log1p(near)
         good = np.flatnonzero(passed)

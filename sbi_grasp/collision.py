@@ -135,12 +135,19 @@ def _swept_counts(points: Any, grasps: Any, boxes: np.ndarray | None, pregrasp_d
     lowest = x[:, 2] + (pts @ R[:, 2, :].T).min(0)
     lo, hi = lo - margin, hi + margin
     count = np.zeros(len(h), dtype=np.int64)
-    step = max(1, _CHUNK // max(1, len(P)))  # a chunk of grasps at a time
-    for i in range(0, len(h), step):
-        local = np.einsum("nji,nmj->nmi", R[i:i + step], P[None] - x[i:i + step, None])
+    for rows, local in _tcp_frame_chunks(P, x, R):
         inside = ((local[:, :, None] >= lo) & (local[:, :, None] <= hi)).all(-1).any(-1)
-        count[i:i + step] = inside.sum(-1)
+        count[rows] = inside.sum(-1)
     return count, lowest
+
+
+def _tcp_frame_chunks(P: np.ndarray, x: np.ndarray, R: np.ndarray):
+    """The cloud ``P (M, 3)`` in the TCP frame of each grasp ``(x, R)``, a chunk of grasps at a
+    time (memory): yields ``(slice of grasps, (n, M, 3))``."""
+    step = max(1, _CHUNK // max(1, len(P)))
+    for i in range(0, len(x), step):
+        yield slice(i, i + step), np.einsum("nji,nmj->nmi", R[i:i + step],
+                                            P[None] - x[i:i + step, None])
 
 
 def closing_region(boxes: np.ndarray | None = None) -> np.ndarray:
@@ -175,10 +182,8 @@ def closing_counts(points: Any, grasps: Any, boxes: np.ndarray | None = None) ->
     q = h[:, 3:] / np.linalg.norm(h[:, 3:], axis=-1, keepdims=True)
     x, R = h[:, :3], quat_to_matrix(q)
     count = np.zeros(len(h), dtype=np.int64)
-    step = max(1, _CHUNK // max(1, len(P)))
-    for i in range(0, len(h), step):
-        local = np.einsum("nji,nmj->nmi", R[i:i + step], P[None] - x[i:i + step, None])
-        count[i:i + step] = ((local >= lo) & (local <= hi)).all(-1).sum(-1)
+    for rows, local in _tcp_frame_chunks(P, x, R):
+        count[rows] = ((local >= lo) & (local <= hi)).all(-1).sum(-1)
     return count
 
 

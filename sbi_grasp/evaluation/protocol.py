@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -144,6 +144,12 @@ class ClutterConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ClutterConfig:
+        """The inverse of :meth:`to_dict` (a stored run's ``config``; keys it lacks default)."""
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
 
 
 @dataclass
@@ -289,14 +295,8 @@ def run_round(world, planner: Planner, objects, streams: RoundStreams | np.rando
         settle_steps: physics steps after each attempt (the grasped object removed first).
     """
     from sbi_grasp.geometry import matrix_to_quat
-    from sbi_grasp.perception import EmptyCloudError, point_cloud
-    from sbi_grasp.sim.camera import (
-        CameraIntrinsics,
-        DexNoise,
-        NoNoise,
-        render_depth,
-        sample_viewpoint,
-    )
+    from sbi_grasp.perception import EmptyCloudError
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, sample_viewpoint
 
     if isinstance(streams, np.random.Generator):
         streams = RoundStreams(int(streams.integers(2**31 - 1)), 0)
@@ -330,10 +330,8 @@ def run_round(world, planner: Planner, objects, streams: RoundStreams | np.rando
             record.stop = "max_attempts"
             break
         T_world_cam = sample_viewpoint(streams.view(k))
-        noise_rng = streams.noise(k)
-        depth = noise.apply(render_depth(world, intr, T_world_cam), noise_rng)
         try:
-            points = point_cloud(depth, intr.K, T_world_cam, noise_rng)
+            points = _observe(world, intr, noise, T_world_cam, streams.noise(k))
         except EmptyCloudError:
             record.stop = "empty_cloud"
             break
@@ -395,6 +393,15 @@ def _planner_info(planner) -> dict[str, Any]:
     return info
 
 
+def _observe(world, intr, noise, T_world_cam: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The cloud of one view: depth rendered from ``T_world_cam``, noised, back-projected."""
+    from sbi_grasp.perception import point_cloud
+    from sbi_grasp.sim.camera import render_depth
+
+    return point_cloud(noise.apply(render_depth(world, intr, T_world_cam), rng), intr.K,
+                       T_world_cam, rng)
+
+
 def _drop_fallen(scene) -> None:
     """Remove objects that left the workspace (knocked off the table)."""
     from sbi_grasp.geometry import Workspace
@@ -453,20 +460,15 @@ def replay_run(summary: dict, objects=None, *, settle_steps: int = 120):
         settle_steps: physics steps after each attempt (as :func:`run_round`).
     """
     from sbi_grasp.geometry import pose_matrix
-    from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.assets import object_set
-    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, render_depth
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise
     from sbi_grasp.sim.gripper import GraspSimulator
     from sbi_grasp.sim.world import World
 
-    c = summary["config"]
-    config = ClutterConfig(n_objects=c["n_objects"], placement_attempts=c["placement_attempts"],
-                           scenario=c.get("scenario", "packed"),
-                           dynamics=c.get("dynamics", "vgn"),
-                           allow_contact=c.get("allow_contact", False))
+    config = ClutterConfig.from_dict(summary["config"])
     if objects is None:
-        objects = object_set(c["objects"], split=c.get("split", "test"))
-    noise = DexNoise() if c.get("depth_noise", "dex") == "dex" else NoNoise()
+        objects = object_set(config.objects, split=config.split)
+    noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
     intr, differ = CameraIntrinsics(), 0
     with World() as world:
         for row, result in summary["results"].items():
@@ -481,10 +483,8 @@ def replay_run(summary: dict, objects=None, *, settle_steps: int = 120):
                         if a.get("grasp") is None:
                             continue
                         cam = np.asarray(a["camera_pose"], float)
-                        T = pose_matrix(cam[:3], cam[3:])
-                        rng = streams.noise(k)
-                        points = point_cloud(noise.apply(render_depth(world, intr, T), rng),
-                                             intr.K, T, rng)
+                        points = _observe(world, intr, noise, pose_matrix(cam[:3], cam[3:]),
+                                          streams.noise(k))
                         yield ReplayedAttempt(row, int(seed["seed"]), int(rnd["round"]), k, a,
                                               scene, points)
                         lifted, _, body = _execute_in_place(
