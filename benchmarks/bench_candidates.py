@@ -90,7 +90,7 @@ def replay(run: Path, variant: str, first: int, last: int, out: Path, margins) -
         ClutterConfig,
         FunctionPlanner,
         RoundStreams,
-        _execute_in_place,
+        execute_in_place,
         run_round,
     )
     from sbi_grasp.sim.assets import object_set
@@ -139,7 +139,7 @@ def replay(run: Path, variant: str, first: int, last: int, out: Path, margins) -
                 views.append({**current, "success": o.success.astype(bool),
                               "reason": o.reason.astype(int)})
                 state["k"] += 1
-                return _execute_in_place(sim, scene, grasp, dyn, config.allow_contact)
+                return execute_in_place(sim, scene, grasp, dyn, config.allow_contact)
 
             run_round(world, FunctionPlanner("replay", plan), objects, RoundStreams(0, r), config,
                       execute=execute)

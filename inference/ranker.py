@@ -39,8 +39,8 @@ import numpy as np
 from sbi_grasp.collision import carried_facts, cloud_counts
 
 __all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
-           "occupancy_digest", "RankedCheckedPlanner", "RANK_SEED", "CLEARANCE_MARGIN",
-           "CLEARANCE_WEIGHT", "abstained_rounds"]
+           "occupancy_digest", "check_ranker_model", "RankedCheckedPlanner", "RANK_SEED",
+           "CLEARANCE_MARGIN", "CLEARANCE_WEIGHT", "abstained_rounds"]
 
 #: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
 RANK_SEED = 1000
@@ -63,8 +63,13 @@ def _save_round(path: Path, views: list[dict], meta: dict) -> None:
 def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             rounds: tuple[int, int] = (0, 100), seed: int = RANK_SEED, dynamics: str = "vgn",
             allow_contact: bool = False, model_dir: str | Path | None = None,
-            progress: bool = True) -> Path:
-    """Label every checked candidate of the views of rounds ``rounds[0] … rounds[1] - 1``.
+            preset: str | None = None, progress: bool = True) -> Path:
+    """Label every candidate of the views of rounds ``rounds[0] … rounds[1] - 1``.
+
+    The views are those the planner that uses the ranker sees: the pipeline of the model's
+    preset (``preset``, default ``default`` in packed scenes and ``pile`` in piles when the
+    model has one) without its ranker, so its proposers and checks make the candidates, and
+    the round goes on with the grasp it chooses without the ranker (in the checks' order).
 
     Args:
         out_dir: where ``<scenario>/round<r>.npz`` are written (finished rounds are skipped).
@@ -77,23 +82,26 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             touches anything on its approach, ``True`` closes it anyway (VGN's clutter-removal
             rule). A folder holds one rule; :func:`load_views` refuses a mix.
         model_dir: the 6-DoF planner's model (``None``: the shipped ``packed_6dof``).
+        preset: the preset whose stages make the candidates (its ranker left out).
 
-    Each file holds per view the cloud ``points (V, N, 3)``, the checked candidates as
-    executed ``grasps (V, K, 7)`` in the check's order, their ``status`` (:data:`FREE`,
-    :data:`BACKED_OFF`, :data:`FLAGGED`), ``success``, failure ``reason``, the MAP's
-    ``log_prob`` and ``rank`` (place in the MAP's order).
+    Each file holds per view the cloud ``points (V, N, 3)``, the candidates as executed
+    ``grasps (V, K, 7)`` in the checks' order, their ``status`` (:data:`FREE`,
+    :data:`BACKED_OFF`, :data:`FLAGGED`: failed a check), ``success``, failure ``reason``, the
+    proposer's ``log_prob`` (NaN for top-down copies) and ``rank`` (place in the proposer's
+    order). A view's candidates are padded to the round's largest count with ``success``
+    False and ``status`` -1 (:func:`load_views` drops them).
     """
+    import dataclasses
+
     import torch
     from tqdm.auto import tqdm
 
-    from inference.models_store import load_trained
-    from inference.planner import MapPlanner
-    from sbi_grasp.collision import CollisionCheckedPlanner
+    from inference.pipeline import GraspPlanner, resolve_planner
     from sbi_grasp.evaluation.protocol import (
         ClutterConfig,
         FunctionPlanner,
         RoundStreams,
-        _execute_in_place,
+        execute_in_place,
         run_round,
     )
     from sbi_grasp.sim.assets import object_set
@@ -109,13 +117,22 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     out = Path(out_dir) / scenario
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
-    trained = load_trained(model_dir, model="packed_6dof")
-    inner = MapPlanner(trained.occupancy, trained.ratios, trained.model)
-    check = CollisionCheckedPlanner(inner)
+    model = "packed_6dof" if model_dir is None else model_dir
+    if preset is None:
+        from inference.pipeline import _model_presets
+
+        _, presets, _ = _model_presets(model)
+        preset = "pile" if scenario == "pile" and "pile" in presets else "default"
+    chosen = resolve_planner(model, preset)
+    unranked = dataclasses.replace(chosen.preset, ranker=None, ranker_min_score=None)
+    from inference.models_store import load_trained
+
+    planner = GraspPlanner(unranked, load_trained(chosen.root), label=f"{chosen.label} unranked")
     todo = [r for r in range(first, last) if not (out / f"round{r:05d}.npz").exists()]
     meta = {"objects": str(objects), "split": "train", "scenario": scenario, "seed": seed,
             "dynamics": dynamics, "model_dir": None if model_dir is None else str(model_dir),
-            "contact": "allow-contact" if allow_contact else "strict"}
+            "contact": "allow-contact" if allow_contact else "strict",
+            "preset": unranked.to_dict()}
     with World() as world:
         for r in tqdm(todo, desc=f"collect {scenario}", unit="round", disable=not progress):
             views: list[dict] = []
@@ -123,17 +140,16 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             state: dict = {"sim": None}
 
             def plan(points, rng, current=current):
-                grasps = check.plan(points, rng)
-                order = check.last["order"]
-                hits, moved = check.last["collides"], check.last["backoff"]
-                status = np.where(~hits, FREE, np.where(np.isfinite(moved), BACKED_OFF, FLAGGED))
+                res = planner.plan_cloud(points, rng)
+                order = res.order if res.grasp is not None else np.arange(len(res.candidates))
+                status = np.where(~res.passed, FLAGGED,
+                                  np.where(res.backoff > 0, BACKED_OFF, FREE))
                 current.update(points=np.asarray(points, np.float32),
-                               grasps=np.asarray(grasps, np.float32),
+                               grasps=np.asarray(res.candidates[order], np.float32),
                                status=status[order].astype(np.int8),
-                               log_prob=inner.last["log_probs"].cpu().numpy()[order]
-                               .astype(np.float32),
+                               log_prob=res.log_prob[order].astype(np.float32),
                                rank=np.asarray(order, np.int16))
-                return grasps
+                return res.ranked()
 
             def execute(scene, grasp, state=state, views=views, current=current):
                 if state["sim"] is None:
@@ -143,26 +159,54 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
                                 allow_contact=config.allow_contact, **dyn)
                 views.append({**current, "success": o.success.astype(bool),
                               "reason": o.reason.astype(np.int8)})
-                return _execute_in_place(sim, scene, grasp, dyn, config.allow_contact)
+                return execute_in_place(sim, scene, grasp, dyn, config.allow_contact)
 
             t0 = time.perf_counter()
             run_round(world, FunctionPlanner("collect", plan), objs, RoundStreams(seed, r),
                       config, execute=execute)
-            _save_round(out / f"round{r:05d}.npz", views,
+            _save_round(out / f"round{r:05d}.npz", _padded(views),
                         {**meta, "round": r, "seconds": time.perf_counter() - t0})
     return out
+
+
+#: ``status`` of a padding row: a copy of one of the view's candidates that fills its row up.
+PADDING = -1
+_PER_CANDIDATE = ("grasps", "status", "success", "reason", "log_prob", "rank")
+
+
+def _pad_view(view: dict, k: int) -> dict:
+    """A view's candidates filled up to ``k`` with copies of its own, in turn (status
+    :data:`PADDING`): a view with fewer candidates counts them a little more in training."""
+    real = np.flatnonzero(view["status"] != PADDING)
+    n = len(view["status"])
+    if n >= k or not len(real):
+        return view
+    extra = real[np.arange(k - n) % len(real)]
+    out = dict(view)
+    for key in _PER_CANDIDATE:
+        out[key] = np.concatenate([view[key], view[key][extra]])
+    out["status"][n:] = PADDING
+    return out
+
+
+def _padded(views: list[dict]) -> list[dict]:
+    """The views of one round with one candidate count (:func:`_pad_view`)."""
+    k = max((len(v["status"]) for v in views), default=0)
+    return [_pad_view(v, k) for v in views]
 
 
 def load_views(folders, rounds=None) -> dict[str, Any]:
     """Every view of the round files under ``folders`` (``<scenario>/round<r>.npz``), stacked;
     ``rounds`` keeps rounds ``first … last - 1`` only (one ``(first, last)`` or a list of them).
     Adds ``round`` and ``scenario`` per view, and ``contact``, the one contact rule of all the
-    files' labels (a mix is refused).
+    files' labels (a mix is refused). Views with fewer candidates than the most are filled up
+    with copies of their own (``status`` :data:`PADDING`).
     """
     spans = None if rounds is None else (
         [tuple(rounds)] if np.isscalar(rounds[0]) else [tuple(r) for r in rounds])
     parts: dict[str, list] = {k: [] for k in (*_KEYS, "round", "scenario")}
     contact: set[str] = set()
+    width = 0
     for folder in [folders] if isinstance(folders, str | Path) else folders:
         for f in sorted(Path(folder).glob("*/round*.npz")):
             r = int(f.stem[5:])
@@ -180,10 +224,17 @@ def load_views(folders, rounds=None) -> dict[str, Any]:
                 n = len(z["success"])
                 for k in _KEYS:
                     parts[k].append(z[k])
+                width = max(width, z["success"].shape[1])
                 parts["round"].append(np.full(n, r))
                 parts["scenario"].append(np.full(n, f.parent.name))
     if not parts["success"]:
         raise ValueError(f"no labelled views under {folders}")
+    if any(a.shape[1] != width for a in parts["success"]):  # rounds of other candidate counts
+        for i in range(len(parts["success"])):
+            views = [_pad_view({k: parts[k][i][v] for k in _PER_CANDIDATE}, width)
+                     for v in range(len(parts["success"][i]))]
+            for k in _PER_CANDIDATE:
+                parts[k][i] = np.stack([v[k] for v in views])
     return {**{k: np.concatenate(v) for k, v in parts.items()}, "contact": contact.pop()}
 
 
@@ -245,6 +296,16 @@ def load_ranker(path: str | Path):
     return ensemble.eval()
 
 
+def check_ranker_model(ranker, occupancy) -> None:
+    """Refuse a ranker trained on the planes of another occupancy network than ``occupancy``
+    (a ranker that records none is taken as it is)."""
+    expected = getattr(ranker, "occupancy_digest", None)
+    if expected is not None and expected != occupancy_digest(occupancy):
+        raise ValueError("the ranker was trained on the planes of another occupancy network "
+                         "than this planner's: train one for this model (python -m "
+                         "inference.ranker collect/train --model-dir ...)")
+
+
 def shipped_ranker() -> Path:
     """The ranking ensemble shipped with the package, for the shipped ``packed_6dof``."""
     from inference.models_store import shipped_model_dir
@@ -297,15 +358,11 @@ class RankedCheckedPlanner:
             raise ValueError(f"clearance_weight must be non-negative, got {clearance_weight}")
         if isinstance(ranker, str | os.PathLike):
             ranker = load_ranker(ranker)
-        expected = getattr(ranker, "occupancy_digest", None)
         occupancy = getattr(getattr(check, "planner", None), "occupancy", None)
         if occupancy is None:
             raise ValueError("the ranker reorders a collision check over a planner built on a "
                              "trained run (one with an occupancy network)")
-        if expected is not None and expected != occupancy_digest(occupancy):
-            raise ValueError("the ranker was trained on the planes of another occupancy network "
-                             "than this planner's: train one for this model (python -m "
-                             "inference.ranker collect/train --model-dir ...)")
+        check_ranker_model(ranker, occupancy)
         self.check, self.ranker = check, ranker
         self.clearance_margin, self.clearance_weight = float(clearance_margin), \
             float(clearance_weight)

@@ -55,9 +55,10 @@ import numpy as np
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE, check_grasps, quat_to_matrix
 from sbi_grasp.sim.hand import PANDA_INNER_GAP
 
-__all__ = ["hand_boxes", "cloud_collisions", "cloud_counts", "closing_region", "closing_counts",
-           "EMPTY_POINTS", "swept_points", "occupancy_collisions", "backed_off",
-           "CollisionCheckedPlanner", "OccupancyQuery"]
+__all__ = ["hand_boxes", "cloud_collisions", "swept_collisions", "cloud_counts",
+           "closing_region", "closing_counts", "EMPTY_POINTS", "swept_points",
+           "occupancy_collisions", "backed_off", "back_off_to_free", "CollisionCheckedPlanner",
+           "OccupancyQuery"]
 
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
 OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -99,10 +100,21 @@ def cloud_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, 
     Returns:
         ``(N,)`` bool, True where a collision is predicted.
     """
+    cloud, table = swept_collisions(points, grasps, boxes, pregrasp_distance=pregrasp_distance,
+                                    table_height=table_height, min_points=min_points)
+    return cloud | table
+
+
+def swept_collisions(points: Any, grasps: Any, boxes: np.ndarray | None = None, *,
+                     pregrasp_distance: float = 0.05, table_height: float = TABLE_HEIGHT,
+                     min_points: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """The two tests of :func:`cloud_collisions` apart: ``(cloud (N,), table (N,))`` bools,
+    True where at least ``min_points`` cloud points lie in a swept box, and where a corner of
+    a swept box lies below the table top."""
     if isinstance(min_points, bool) or not isinstance(min_points, int) or min_points < 1:
         raise ValueError(f"min_points must be a positive int, got {min_points!r}")
     inside, lowest = _swept_counts(points, grasps, boxes, pregrasp_distance, 0.0)
-    return (lowest < table_height) | (inside >= min_points)
+    return inside >= min_points, lowest < table_height
 
 
 def cloud_counts(points: Any, grasps: Any, boxes: np.ndarray | None = None, *,
@@ -197,6 +209,66 @@ def backed_off(grasps: Any, distances: Any) -> np.ndarray:
     out = np.repeat(h[:, None], len(d), axis=1)
     out[..., :3] -= d[None, :, None] * z[:, None]
     return out
+
+
+def back_off_to_free(points: Any, grasps: Any, boxes: np.ndarray | None = None, *,
+                     occupancy: OccupancyQuery | None = None, backoff: float = BACKOFF,
+                     backoff_step: float = BACKOFF_STEP, min_points: int = 3,
+                     spacing: float = 0.01, occupancy_inset: float = OCCUPANCY_INSET,
+                     occupancy_threshold: float = OCCUPANCY_THRESHOLD,
+                     occupancy_points: int = OCCUPANCY_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """The nearest predicted-free pose of each flagged grasp back along its approach axis.
+
+    Steps of ``backoff_step`` up to ``backoff`` (module notes); steps that leave the workspace
+    or that the cheap cloud and table test flags are skipped; among the others the occupancy
+    query (when given) finds the nearest free one by bisection: the steps are ordered so that
+    the hand is freer and freer along them, so the first step is queried first (usually free),
+    then the last (is any free?), then the middle of what is left, a handful of batched
+    queries. Returns the moved grasps ``(N, 7)`` and their distances ``(N,)``, ``nan`` where
+    no step is free.
+    """
+    if not (np.isfinite(backoff) and backoff >= 0):
+        raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
+    if not (np.isfinite(backoff_step) and backoff_step > 0):
+        raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
+    grasps = np.asarray(grasps, dtype=np.float64).reshape(-1, 7)
+    d = backoff_step * np.arange(1, int(np.floor(backoff / backoff_step + 1e-9)) + 1)
+    cand = backed_off(grasps, d)  # (N, D, 7)
+    ok = ((cand[..., :3] >= 0.0) & (cand[..., :3] <= WORKSPACE_SIZE)).all(-1)
+    if ok.any():
+        ok[ok] = ~cloud_collisions(points, cand[ok], boxes, min_points=min_points)
+    positions = [np.flatnonzero(row) for row in ok]
+    n = len(positions)
+    if occupancy is None:
+        first = np.array([pos[0] if len(pos) else -1 for pos in positions], dtype=int)
+    else:
+        lo, hi = np.full(n, -1), np.full(n, -1)  # last occupied / first free position
+        probe = {r: 0 for r in range(n) if len(positions[r])}
+        while probe:
+            rows = np.fromiter(probe, int)
+            cols = np.array([positions[r][probe[r]] for r in rows])
+            occupied = occupancy_collisions(
+                occupancy, points, cand[rows, cols], boxes, spacing=spacing,
+                inset=occupancy_inset, threshold=occupancy_threshold,
+                min_points=occupancy_points)
+            nxt = {}
+            for r, o in zip(rows, occupied, strict=True):
+                if o:
+                    lo[r] = probe[r]
+                else:
+                    hi[r] = probe[r]
+                if hi[r] < 0 and lo[r] < len(positions[r]) - 1:
+                    nxt[r] = len(positions[r]) - 1
+                elif hi[r] >= 0 and hi[r] - lo[r] > 1:
+                    nxt[r] = (lo[r] + hi[r]) // 2
+            probe = nxt
+        first = np.array([positions[r][hi[r]] if hi[r] >= 0 else -1 for r in range(n)],
+                         dtype=int)
+    dist = np.full(n, np.nan)
+    out = grasps.copy()
+    for r in np.flatnonzero(first >= 0):
+        dist[r], out[r] = d[first[r]], cand[r, first[r]]
+    return out, dist
 
 
 def _check_cloud_and_grasps(points: Any, grasps: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -419,57 +491,11 @@ class CollisionCheckedPlanner:
         return cloud, occupied
 
     def _back_off(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The nearest predicted-free pose of each flagged grasp back along its approach axis.
-
-        Steps that leave the workspace or that the cheap cloud and table test flags are
-        skipped; among the others the occupancy query finds the nearest free one
-        (:meth:`_first_free`). Returns the moved grasps ``(N, 7)`` and their distances ``(N,)``,
-        ``nan`` where no step is free.
-        """
-        d = self.backoff_step * np.arange(
-            1, int(np.floor(self.backoff / self.backoff_step + 1e-9)) + 1)
-        cand = backed_off(grasps, d)  # (N, D, 7)
-        ok = ((cand[..., :3] >= 0.0) & (cand[..., :3] <= WORKSPACE_SIZE)).all(-1)
-        if ok.any():
-            ok[ok] = ~cloud_collisions(points, cand[ok], self.boxes, min_points=self.min_points)
-        first = self._first_free(points, cand, [np.flatnonzero(row) for row in ok])
-        dist = np.full(len(grasps), np.nan)
-        out = grasps.astype(np.float64).copy()
-        for r in np.flatnonzero(first >= 0):
-            dist[r], out[r] = d[first[r]], cand[r, first[r]]
-        return out, dist
-
-    def _first_free(self, points: np.ndarray, cand: np.ndarray,
-                    positions: list[np.ndarray]) -> np.ndarray:
-        """For each row ``r``, the first of the steps ``positions[r]`` (indices into ``cand``'s
-        second axis) that the occupancy query leaves free (-1: none); the steps are ordered so that
-        the hand is freer and freer along them. The first step is queried first (usually free),
-        then the last (is any free?), then bisection between: a handful of batched queries."""
-        n = len(positions)
-        if self.occupancy is None:
-            return np.array([pos[0] if len(pos) else -1 for pos in positions], dtype=int)
-        lo, hi = np.full(n, -1), np.full(n, -1)  # last occupied / first free position
-        probe = {r: 0 for r in range(n) if len(positions[r])}
-        while probe:
-            rows = np.fromiter(probe, int)
-            cols = np.array([positions[r][probe[r]] for r in rows])
-            occupied = occupancy_collisions(
-                self.occupancy, points, cand[rows, cols], self.boxes, spacing=self.spacing,
-                inset=self.occupancy_inset, threshold=self.occupancy_threshold,
-                min_points=self.occupancy_points)
-            nxt = {}
-            for r, o in zip(rows, occupied, strict=True):
-                if o:
-                    lo[r] = probe[r]
-                else:
-                    hi[r] = probe[r]
-                if hi[r] < 0 and lo[r] < len(positions[r]) - 1:
-                    nxt[r] = len(positions[r]) - 1
-                elif hi[r] >= 0 and hi[r] - lo[r] > 1:
-                    nxt[r] = (lo[r] + hi[r]) // 2
-            probe = nxt
-        return np.array([positions[r][hi[r]] if hi[r] >= 0 else -1 for r in range(n)],
-                        dtype=int)
+        return back_off_to_free(
+            points, grasps, self.boxes, occupancy=self.occupancy, backoff=self.backoff,
+            backoff_step=self.backoff_step, min_points=self.min_points, spacing=self.spacing,
+            occupancy_inset=self.occupancy_inset, occupancy_threshold=self.occupancy_threshold,
+            occupancy_points=self.occupancy_points)
 
     def close(self) -> None:
         close = getattr(self.planner, "close", None)

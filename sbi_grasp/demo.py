@@ -143,7 +143,8 @@ def draw_grasps(ax, grasps: np.ndarray, colors, linewidth: float = 2.0) -> None:
 
 def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps: np.ndarray,
                  success: np.ndarray, planner_name: str, n_objects: int,
-                 samples: np.ndarray | None = None):
+                 samples: np.ndarray | None = None, passed: np.ndarray | None = None,
+                 refused: np.ndarray | None = None):
     """The demo's picture: camera image, cloud with grasps as grippers, noisy depth image.
 
     Args:
@@ -154,6 +155,8 @@ def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps:
         planner_name: shown in the middle panel's title.
         n_objects: objects in the scene.
         samples: optional ``(M, 7)`` posterior samples (positions shown, 8 as grippers).
+        passed, refused: optional ``(P, 7)`` candidates the planner's checks passed and
+            ``(R, 7)`` those they refused, not executed (thin blue and thin grey grippers).
 
     Returns:
         The matplotlib figure (the caller saves and closes it).
@@ -167,12 +170,19 @@ def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps:
     ax0.imshow(rgb)
     ax0.set_title(f"camera image: {n_objects} objects")
     ax0.axis("off")
+
     ax1 = fig.add_subplot(1, 3, 2, projection="3d")
     ax1.scatter(points[:, 0], points[:, 1], points[:, 2], s=1, c=points[:, 2], cmap="viridis")
     handles = [Line2D([], [], color="tab:green", linewidth=2.5, label="grasp executed: lifted"),
                Line2D([], [], color="tab:red", linewidth=2.5, label="grasp executed: failed"),
                Line2D([], [], color="tab:olive", marker=".", linestyle="none", markersize=6,
                       label="observed cloud (coloured by height)")]
+    for extra, color, what in ((refused, "0.6", "refused by the checks"),
+                               (passed, "tab:blue", "passed the checks")):
+        if extra is not None and len(extra):
+            draw_grasps(ax1, extra, [color] * len(extra), linewidth=0.6)
+            handles.append(Line2D([], [], color=color, linewidth=0.8,
+                                  label=f"candidates {what} ({len(extra)})"))
     if samples is not None and len(samples):
         ax1.scatter(samples[:, 0], samples[:, 1], samples[:, 2], s=6, c="tab:orange")
         shown = min(8, len(samples))
@@ -187,6 +197,7 @@ def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps:
             zlabel="z [m]")
     ax1.legend(handles=handles, loc="upper left", fontsize=7, framealpha=0.8)
     ax1.set_title(f"point cloud and grasps\n{planner_name}", pad=14)
+
     ax2 = fig.add_subplot(1, 3, 3)
     im = ax2.imshow(np.where(depth > 0, depth, np.nan), cmap="magma")
     fig.colorbar(im, ax=ax2, label="depth [m]", fraction=0.046, pad=0.02)
@@ -196,15 +207,15 @@ def scene_figure(rgb: np.ndarray, points: np.ndarray, depth: np.ndarray, grasps:
 
 
 def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui: bool = False,
-             n_objects: int = 5, planner: Callable | None = None, max_grasps: int = 5,
-             planner_name: str = "top-down heuristic",
-             posterior_samples: Callable | None = None,
+             n_objects: int = 5, planner=None, posterior_samples: Callable | None = None,
              save_view: str | Path | None = None) -> str:
     """Run the demo and write ``scene.png`` under ``out``; returns a printable summary.
 
     Args:
-        planner: ``(points, rng) -> grasps (K, 7)`` ranked best first; the first
-            ``max_grasps`` are executed, each from the same settled scene.
+        planner: a planner pipeline (:class:`inference.pipeline.GraspPlanner`, or anything
+            with ``name`` and ``plan_cloud(points, rng)`` returning its result); its chosen
+            grasp is executed, and its passed and refused candidates are drawn. ``None``: the
+            top-down heuristic's first five grasps, each executed from the same settled scene.
         posterior_samples: optional ``points -> grasps (M, 7)`` drawn in the picture.
         save_view: a folder to write the camera view to (:func:`write_view`).
     """
@@ -233,6 +244,9 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
         check_display()
     rng = np.random.default_rng(seed)
     world = World(gui=gui)
+    passed = refused = None
+    declined = None
+    name = "top-down heuristic" if planner is None else planner.name
     try:
         scene = build_scene(world, object_set(objects), rng, n_objects=n_objects)
         intr = CameraIntrinsics()
@@ -245,9 +259,16 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
             write_view(save_view, depth, intr.K, T_world_cam, points)
         t0 = time.perf_counter()
         if planner is None:
-            grasps = top_down_candidates(points)[:max_grasps]
+            grasps = top_down_candidates(points)[:5]
         else:
-            grasps = np.asarray(planner(points, rng))[:max_grasps]
+            res = planner.plan_cloud(points, rng)
+            others = np.ones(len(res.candidates), bool)
+            if res.chosen is not None:
+                others[res.chosen] = False
+            passed = res.candidates[others & res.passed]
+            refused = res.candidates[others & ~res.passed]
+            grasps = res.candidates[[res.chosen]] if res.chosen is not None else np.zeros((0, 7))
+            declined = res.declined
         plan_seconds = time.perf_counter() - t0
         samples = None if posterior_samples is None else np.asarray(posterior_samples(points))
         outcomes = GraspSimulator(world).execute(grasps, scene.object_ids,
@@ -255,14 +276,19 @@ def run_demo(out: str | Path, *, seed: int = 0, objects: str | None = None, gui:
     finally:
         world.close()
 
-    fig = scene_figure(rgb, points, depth, grasps, outcomes.success, planner_name,
-                       scene.latent.n_objects, samples)
+    fig = scene_figure(rgb, points, depth, grasps, outcomes.success, name,
+                       scene.latent.n_objects, samples, passed=passed, refused=refused)
     path = out / "scene.png"
     tmp = path.with_name("scene.tmp.png")
     fig.savefig(tmp, dpi=110)
     plt.close(fig)
     tmp.replace(path)
-    lines = [f"planner: {planner_name} ({plan_seconds:.2f} s)"]
+    lines = [f"planner: {name} ({plan_seconds:.2f} s)"]
+    if passed is not None:
+        lines.append(f"candidates: {len(passed) + len(grasps)} passed the checks, "
+                     f"{len(refused)} refused")
+    if declined is not None:
+        lines.append(f"no grasp: the planner declined the view ({declined})")
     lines += [f"grasp {i}: {REASONS[r]}" for i, r in enumerate(outcomes.reason)]
     if save_view is not None:
         lines.append(f"camera view written to {save_view} (plan it with `sbi-grasp plan "

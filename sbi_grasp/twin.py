@@ -31,12 +31,13 @@ import numpy as np
 from sbi_grasp.collision import OccupancyQuery, carried_facts
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE
 
-__all__ = ["twin_scene", "TwinCheckedPlanner", "TWIN_DENSITY", "TWIN_VOXEL"]
+__all__ = ["twin_scene", "TwinCheckedPlanner", "TWIN_DENSITY", "TWIN_VOXEL",
+           "TWIN_SETTLE_STEPS"]
 
 #: Defaults of the twin: cell size (m) and density (kg/m³) of the completed shapes.
 TWIN_VOXEL, TWIN_DENSITY = 0.0075, 500.0
 #: Physics steps the twin's bodies settle for before the grasps (they start on their cells).
-_SETTLE_STEPS = 60
+TWIN_SETTLE_STEPS = 60
 
 
 def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = TWIN_VOXEL,
@@ -167,7 +168,7 @@ class TwinCheckedPlanner:
             bodies = twin_scene(world, self.occupancy, points, voxel=self.voxel,
                                 density=self.density)
             if bodies:
-                world.step(_SETTLE_STEPS)
+                world.step(TWIN_SETTLE_STEPS)
                 lifted = GraspSimulator(world).execute(tried, bodies, allow_contact=False,
                                                        **self.dynamics).success.astype(bool)
             else:

@@ -50,7 +50,7 @@ from sbi_grasp.sim.scene import DYNAMICS, SCENARIOS, check_dynamics, check_scena
 __all__ = ["Planner", "TrialPlanner", "FunctionPlanner", "ClutterConfig", "AttemptRecord",
            "RoundRecord", "SeedResult", "RoundStreams", "summarize_rounds", "run_round",
            "clutter_removal", "replay_run", "ReplayedAttempt", "STOP_REASONS", "SCENARIOS",
-           "DYNAMICS", "PLANNER_ERROR"]
+           "DYNAMICS", "PLANNER_ERROR", "execute_in_place"]
 
 STOP_REASONS = ("cleared", "empty_cloud", "no_grasp", "failures", "max_attempts")
 #: Outcome of an attempt whose planner raised.
@@ -312,7 +312,7 @@ def run_round(world, planner: Planner, objects, streams: RoundStreams | np.rando
         sim = GraspSimulator(world)
     if execute is None:
         def execute(scene, grasp):
-            return _execute_in_place(sim, scene, grasp, dynamics, config.allow_contact)
+            return execute_in_place(sim, scene, grasp, dynamics, config.allow_contact)
 
     def trial(grasps: np.ndarray) -> np.ndarray:
         out = sim.execute(np.asarray(grasps, float).reshape(-1, 7), scene.object_ids,
@@ -413,7 +413,7 @@ def _drop_fallen(scene) -> None:
             scene.remove_object(body)
 
 
-def _execute_in_place(sim, scene, grasp: np.ndarray, dynamics: dict[str, float],
+def execute_in_place(sim, scene, grasp: np.ndarray, dynamics: dict[str, float],
                       allow_contact: bool) -> tuple[bool, str, int]:
     """Execute one grasp and leave the world as it left it (the caller removes and settles)."""
     from sbi_grasp.sim.gripper import REASONS
@@ -487,7 +487,7 @@ def replay_run(summary: dict, objects=None, *, settle_steps: int = 120):
                                           streams.noise(k))
                         yield ReplayedAttempt(row, int(seed["seed"]), int(rnd["round"]), k, a,
                                               scene, points)
-                        lifted, _, body = _execute_in_place(
+                        lifted, _, body = execute_in_place(
                             sim, scene, np.asarray(a["grasp"], float), dynamics,
                             config.allow_contact)
                         differ += lifted != (a["outcome"] == "success")

@@ -43,16 +43,21 @@ PlannerFactory = Callable[["Variant"], Any]
 
 @dataclass(frozen=True)
 class Variant:
-    """One row of the table: a planner, optionally behind the cloud check, the ranker (its
-    checked candidates reordered by :class:`inference.ranker.RankedCheckedPlanner`), the twin
-    and the arm."""
+    """One row of the table: its key, the planner spec the factory builds it from, and the
+    planner's whole configuration (its preset, as a dict) and digest when it has one.
+
+    Rounds are stored under the key and the digest (:attr:`store_key`), so a preset changed
+    under the same name starts new rounds instead of resuming others."""
 
     key: str
     planner: str
-    collision_check: bool = False
-    reachability: bool = False
-    twin: bool = False
-    rank: bool = False
+    preset: dict[str, Any] | None = None
+    digest: str | None = None
+
+    @property
+    def store_key(self) -> str:
+        safe = "".join(c if c.isalnum() or c in "-_.:+" else "_" for c in self.key).lstrip(".")
+        return f"{safe}-{self.digest}" if self.digest else safe
 
 
 def _round_dict(record: RoundRecord, variant: Variant, planner_name: str, seed: int,
@@ -91,7 +96,7 @@ def _run_task(variant: Variant, seed: int, rounds: Sequence[int], config: Clutte
                 rec = run_round(world, planner, objects, RoundStreams(seed, r), config)
                 d = _round_dict(rec, variant, planner.name, seed, r)
                 if store is not None:
-                    store.put(variant.key, seed, r, d)
+                    store.put(variant.store_key, seed, r, d)
                 out.append(d)
     finally:
         _close(planner)
@@ -155,7 +160,7 @@ def run_evaluation(variants: Sequence[Variant], config: ClutterConfig, seeds: Se
         for v in variants:
             for s in seeds:
                 for r in range(config.rounds):
-                    d = store.get(v.key, s, r)
+                    d = store.get(v.store_key, s, r)
                     if d is not None:
                         records[v.key, s, r] = d
     pending = {(v.key, s): [r for r in range(config.rounds) if (v.key, s, r) not in records]
@@ -219,7 +224,7 @@ def _run_serial(variants, config, seeds, make_planner, pending, records, store, 
                         rec = run_round(world, planner, objects, RoundStreams(s, r), config)
                         d = _round_dict(rec, v, planner.name, s, r)
                         if store is not None:
-                            store.put(v.key, s, r, d)
+                            store.put(v.store_key, s, r, d)
                         records[v.key, s, r] = d
                         bar.update(1)
                         write()
@@ -311,7 +316,7 @@ def summarize(variants: Sequence[Variant], config: ClutterConfig, seeds: Sequenc
         rounds = [records[v.key, s, r] for s, r in done]
         entry: dict[str, Any] = {
             "planner": rounds[0]["planner"] if rounds else v.planner,
-            "collision_check": v.collision_check, "reachability": v.reachability,
+            "spec": v.planner, "preset": v.preset, "preset_digest": v.digest,
             "rounds": len(rounds), "complete": len(rounds) == len(keys)}
         if rounds:
             c = _counts(rounds)
@@ -342,7 +347,7 @@ def summarize(variants: Sequence[Variant], config: ClutterConfig, seeds: Sequenc
             entry["stops"] = dict(Counter(d["stop"] for d in rounds))
             reach = [a["info"]["first_choice_reachable"] for a in attempts
                      if a.get("info", {}).get("first_choice_reachable") is not None]
-            if v.reachability:
+            if (v.preset or {}).get("reachability"):
                 entry["first_choice_reachable"] = (sum(reach) / len(reach) if reach else None)
         entry["seeds"] = []
         for s in seeds:
