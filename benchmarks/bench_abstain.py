@@ -1,7 +1,7 @@
 """What a score threshold on the ranked planner buys: GSR and DR when low-scored views end rounds.
 
 VGN's clutter removal ends a round when its network finds no grasp above a quality threshold.
-``sbi-grasp evaluate --ranker-min-score T`` does the same with the ranked planner's score (the
+A ranked preset's ``ranker_min_score: T`` does the same with the ranked planner's score (the
 first choice's log ratio less the clearance term): a view whose first choice scores below ``T``
 ends the round. Declining a view changes nothing before it, so the rounds of any threshold
 follow from one run without it (:func:`inference.ranker.abstained_rounds`). This script reads
@@ -35,7 +35,7 @@ def load_rounds(paths, row=None):
         setting = json.dumps({k: v for k, v in summary["config"].items() if k != "rounds"},
                              sort_keys=True)
         ranked = [k for k, v in results.items()
-                  if any("rank_score" in (a.get("info") or {}) for s in v["seeds"]
+                  if any("top_score" in (a.get("info") or {}) for s in v["seeds"]
                          for r in s["rounds"] for a in r["attempts"])]
         key = name or (ranked[0] if len(ranked) == 1 else None)
         if key is None or key not in results:
@@ -68,8 +68,9 @@ def main() -> None:
     from inference.ranker import abstained_rounds
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("summary", nargs="+", help="JSON of sbi-grasp evaluate --ranker runs")
-    parser.add_argument("--row", default=None, help="the ranked row (e.g. map6+cc+rank)")
+    parser.add_argument("summary", nargs="+",
+                        help="JSON of sbi-grasp evaluate runs of a ranked preset")
+    parser.add_argument("--row", default=None, help="the ranked row (e.g. packed_6dof:ranked)")
     parser.add_argument("--min-score", type=float, action="append", default=None,
                         help="thresholds to read (repeatable; default: a grid of the scores' "
                              "quantiles)")
@@ -81,7 +82,7 @@ def main() -> None:
     name, base = load_rounds(args.summary, args.row)
     abstained_rounds(base, -np.inf)  # refuses attempts without the ranker's scores
     attempts = [a for r in base for a in r["attempts"]]
-    score = np.array([a["info"]["rank_score"] if a["info"]["rank_passed"] else -np.inf
+    score = np.array([a["info"]["top_score"] if a["info"]["ranked"] else -np.inf
                       for a in attempts])
     lifted = np.array([a["outcome"] == "success" for a in attempts])
     print(f"{name}: {len(base)} rounds, {len(attempts)} attempts, "

@@ -44,8 +44,7 @@ class _Memo:
 
 
 def main() -> None:
-    from inference.models_store import load_trained
-    from inference.planner import MapPlanner
+    from inference.pipeline import View, load_planner
     from sbi_grasp.collision import (
         OCCUPANCY_INSET,
         OCCUPANCY_POINTS,
@@ -73,8 +72,7 @@ def main() -> None:
 
     torch.set_num_threads(1)
     objects = object_set(None, "test")
-    trained = load_trained(args.model_dir, model="packed_6dof")
-    network = MapPlanner(trained.occupancy, trained.ratios, trained.model)
+    network = load_planner(args.model_dir or "packed_6dof", "map")
     intr = CameraIntrinsics()
     boxes = hand_boxes()
     default = (OCCUPANCY_THRESHOLD, OCCUPANCY_INSET, OCCUPANCY_POINTS)
@@ -94,9 +92,11 @@ def main() -> None:
             P = point_cloud(DexNoise().apply(render_depth(world, intr, T), rng), intr.K, T, rng)
             x = P[rng.integers(0, len(P), args.grasps)] + rng.normal(0, 0.01, (args.grasps, 3))
             near = np.concatenate([np.clip(x, 0.001, 0.299), random_quat(args.grasps, rng)], 1)
-            for family, h in (("near-cloud", near), ("map", network.plan(P, rng))):
+            view = View(P, network.model)
+            for family, h in (("near-cloud", near),
+                              ("map", network.plan_cloud(P, rng).candidates)):
                 flags = {"cloud": cloud_collisions(P, h, boxes)}
-                query = _Memo(network.occupancy_probability)
+                query = _Memo(view.occupancy_probability)
                 for v in sorted(variants, key=lambda v: v[1]):  # one query per inset
                     t, inset, n = v
                     occ = occupancy_collisions(query, P, h, boxes, threshold=t, inset=inset,
@@ -114,7 +114,7 @@ def main() -> None:
             cloud_collisions(P, near[:20], boxes)
             times["cloud"].append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            occupancy_collisions(network.occupancy_probability, P, near[:20], boxes)
+            occupancy_collisions(view.occupancy_probability, P, near[:20], boxes)
             times["occupancy"].append(time.perf_counter() - t0)
             print(f"scene {i + 1}/{args.scenes} done", flush=True)
     print(f"{args.scenes} {args.scenario} scenes x {args.grasps} grasps; check of 20 candidates: "

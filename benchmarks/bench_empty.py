@@ -6,7 +6,7 @@ runs (``sbi_grasp.evaluation.protocol.replay_run``: each round rebuilt, each vie
 each recorded grasp executed as it was), counts the cloud points between the fingers of the
 grasp that was executed (``collision.closing_counts``) and splits the attempts by outcome, as
 ``bench_collision`` splits collisions: for each threshold ``k``, the attempts with fewer than
-``k`` points, i.e. what ``evaluate --empty-check`` (threshold ``EMPTY_POINTS``) would have
+``k`` points, i.e. what a preset's ``empty_check`` (threshold ``EMPTY_POINTS``) would have
 skipped::
 
     python benchmarks/bench_empty.py runs/ev/m4p_s0.json [more runs] [--threshold 1 3 10]

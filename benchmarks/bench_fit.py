@@ -19,7 +19,7 @@ attempts (and how many of them lifted) by whether that placement fits; an object
 in a round at scales on both sides of the limit counts as unknown. ``--replay`` replays every
 attempt (the round's scene rebuilt, the grasps before it executed as recorded; a run's grasps
 replay exactly), renders its view again and splits the attempts also by the verdict of the
-width check (``evaluate --width-check``, :class:`sbi_grasp.collision.WidthCheckedPlanner`) on
+width check (a preset's ``width_check``, :class:`inference.pipeline.WidthCheck`) on
 that view: how many too-wide placements it catches, and how many fitting ones it would skip.
 
     python benchmarks/bench_fit.py /work/shared/assets/vgn/packed/test --replay \
@@ -81,7 +81,7 @@ def main() -> None:
     ap.add_argument("--runs", nargs="*", default=(), help="evaluate summaries to split")
     ap.add_argument("--replay", action="store_true",
                     help="replay the runs' attempts and split them by the width check's verdict "
-                         "too (evaluate --width-check)")
+                         "too (a preset's width_check)")
     args = ap.parse_args()
     from sbi_grasp.sim.assets import UrdfFolder
     from sbi_grasp.sim.splits import heldout_names

@@ -151,8 +151,7 @@ def wilson_text(k: int, n: int, z: float = 1.96) -> str:
 
 def outcomes(hands: list[tuple[str, Path | None]], scenes: int, seed: int) -> None:
     """Paired outcomes of the same grasps on the same scenes with each hand (module notes)."""
-    from inference.models_store import load_trained
-    from inference.planner import MapPlanner
+    from inference.pipeline import load_planner
     from sbi_grasp.heuristic import top_down_candidates
     from sbi_grasp.perception import point_cloud
     from sbi_grasp.sim.assets import object_set
@@ -161,8 +160,7 @@ def outcomes(hands: list[tuple[str, Path | None]], scenes: int, seed: int) -> No
     from sbi_grasp.sim.scene import Scene, build_scene
 
     objects = object_set(None, "test")
-    t = load_trained(None, model="packed_6dof")
-    planner = MapPlanner(t.occupancy, t.ratios, t.model)
+    planner = load_planner("packed_6dof", "map")
     intr = CameraIntrinsics()
     reasons = {name: [] for name, _ in hands}
     families = []
@@ -172,7 +170,8 @@ def outcomes(hands: list[tuple[str, Path | None]], scenes: int, seed: int) -> No
             scene = build_scene(world, objects, rng, n_objects=5)
             T = sample_viewpoint(rng)
             P = point_cloud(DexNoise().apply(render_depth(world, intr, T), rng), intr.K, T, rng)
-            grasps = {"map": planner.plan(P, rng), "heuristic": top_down_candidates(P)}
+            grasps = {"map": planner.plan_cloud(P, rng).candidates,
+                      "heuristic": top_down_candidates(P)}
             for name, path in hands:
                 scene = Scene.from_latent(world, scene.latent)
                 sim = GraspSimulator(world, panda_hand(path))

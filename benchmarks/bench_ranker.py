@@ -5,7 +5,7 @@ rounds (training objects); ``train`` fits the ranker on some rounds. This script
 ranker on *other* rounds of the same collection (``--rounds``): for every view, the success of
 the first choice under the check's order, under the ranker's log ratio alone (passed candidates
 by it, flagged ones after), under the planner's rule (the log ratio less the clearance term,
-:class:`inference.ranker.RankedCheckedPlanner`), and under a few alternatives (each clearance
+:class:`inference.pipeline.RankerScore`), and under a few alternatives (each clearance
 margin and weight of ``--grid``, the MAP's log density added), paired by view, with a bootstrap
 over rounds; and how often some candidate works (the ceiling).
 
@@ -16,7 +16,7 @@ over rounds; and how often some candidate works (the ceiling).
 first one's and the paired difference of the two planner's rules (other − first).
 
 It is a screen on training objects' scenes under the collection's rules; the benchmark is a
-whole ``sbi-grasp evaluate --ranker`` run on unseen objects.
+whole ``sbi-grasp evaluate`` run of a ranked preset on unseen objects.
 """
 
 from __future__ import annotations
@@ -39,29 +39,31 @@ def scores(data: dict, ranker_path: Path, model_dir=None,
     from tqdm.auto import tqdm
 
     from inference.models_store import load_trained
-    from inference.planner import MapPlanner
-    from inference.ranker import RankedCheckedPlanner
-    from sbi_grasp.collision import CollisionCheckedPlanner, cloud_counts
+    from inference.pipeline import RankerScore, View
+    from inference.ranker import check_ranker_model, load_ranker
+    from sbi_grasp.collision import cloud_counts, hand_boxes
 
     torch.set_num_threads(1)
     trained = load_trained(model_dir, model="packed_6dof")
-    check = CollisionCheckedPlanner(MapPlanner(trained.occupancy, trained.ratios, trained.model))
-    ranked = RankedCheckedPlanner(check, ranker_path)
+    ensemble = load_ranker(ranker_path)
+    check_ranker_model(ensemble, trained.occupancy)
+    stage = RankerScore(ensemble)
+    boxes = hand_boxes()
     out = np.zeros(data["success"].shape, np.float32)
-    margins = dict.fromkeys((ranked.clearance_margin, *margins))
+    margins = dict.fromkeys((stage.margin, *margins))
     near = {m: np.zeros(data["success"].shape, np.int64) for m in margins}
     for i in tqdm(range(len(out)), desc="views", unit="view"):
-        out[i] = ranked.scores(data["points"][i], data["grasps"][i])
+        out[i] = stage.log_ratios(View(data["points"][i], trained), data["grasps"][i])
         for m in margins:
-            near[m][i] = cloud_counts(data["points"][i], data["grasps"][i], check.boxes, margin=m)
+            near[m][i] = cloud_counts(data["points"][i], data["grasps"][i], boxes, margin=m)
     return out, near
 
 
 def first_choice(score: np.ndarray, status: np.ndarray) -> np.ndarray:
     """Index per view of the best-scored passed candidate (else the first)."""
-    from inference.ranker import FLAGGED
+    from inference.ranker import FLAGGED, PADDING
 
-    s = np.where(status != FLAGGED, score, -np.inf)
+    s = np.where((status != FLAGGED) & (status != PADDING), score, -np.inf)
     pick = np.argmax(s, axis=1)
     return np.where(np.isfinite(s.max(1)), pick, 0)
 

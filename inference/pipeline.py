@@ -371,12 +371,23 @@ class EmptyCheck:
 class TwinCheck:
     """The first ``max_candidates`` passed candidates (in the checks' order) executed in a
     physics twin of the view (:func:`sbi_grasp.twin.twin_scene`, the benchmark's hand
-    dynamics, strict contact); those that lift nothing there fail."""
+    dynamics, strict contact); those that lift nothing there fail. The twin's shapes are the
+    view's occupancy network's (or those of ``occupancy``, a query ``(cloud, queries) ->
+    probabilities``)."""
 
     name = "twin"
 
-    def __init__(self, density: float, max_candidates: int = 20) -> None:
-        self.density, self.max_candidates = float(density), int(max_candidates)
+    def __init__(self, density: float = 500.0, max_candidates: int = 20, *,
+                 occupancy=None) -> None:
+        if isinstance(max_candidates, bool) or not isinstance(max_candidates, int) \
+                or max_candidates < 1:
+            raise ValueError(f"max_candidates must be a positive int, got {max_candidates!r}")
+        if not (np.isfinite(density) and density > 0):
+            raise ValueError(f"density must be positive, got {density}")
+        if occupancy is not None and not callable(occupancy):
+            raise TypeError("occupancy must be a callable (cloud, queries) -> probabilities")
+        self.density, self.max_candidates = float(density), max_candidates
+        self.occupancy = occupancy
 
     def __call__(self, view: View, cands: Candidates) -> None:
         from sbi_grasp.sim.gripper import GraspSimulator
@@ -388,8 +399,8 @@ class TwinCheck:
         if not tried:
             return
         with World() as world:
-            bodies = twin_scene(world, view.occupancy_probability, view.points,
-                                density=self.density)
+            bodies = twin_scene(world, self.occupancy or view.occupancy_probability,
+                                view.points, density=self.density)
             lifted = np.zeros(len(tried), bool)
             if bodies:
                 world.step(TWIN_SETTLE_STEPS)
@@ -419,27 +430,36 @@ class RankerScore:
         self.clearance, self.margin = float(clearance), CLEARANCE_MARGIN
         self.boxes = hand_boxes()
 
-    def __call__(self, view: View, cands: Candidates) -> None:
+    def log_ratios(self, view: View, poses: np.ndarray) -> np.ndarray:
+        """The ensemble's log ratio ``(K,)`` of grasps ``poses (K, 7)`` in the view (its
+        encoded planes)."""
         import torch
 
         from inference.posterior import module_on_device
-        from sbi_grasp.collision import cloud_counts
         from sbi_grasp.nets.ratio import BoundRatios
 
+        post = view.posterior
+        ranker = module_on_device(self.ensemble, post.device)
+        h = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=post.device)
+        with torch.no_grad():
+            return BoundRatios([ranker], post.planes)(
+                h, torch.ones(len(h), device=post.device), validate=True).cpu().numpy()
+
+    def near(self, view: View, poses: np.ndarray) -> np.ndarray:
+        """Cloud points within the clearance margin of each grasp's swept boxes ``(K,)``."""
+        from sbi_grasp.collision import cloud_counts
+
+        return cloud_counts(view.points, poses, self.boxes, margin=self.margin)
+
+    def __call__(self, view: View, cands: Candidates) -> None:
         if not cands.passed.any():
             return
         # Every candidate, in the checks' order, is scored in one batch.
         order = cands.check_order()
         poses = cands.poses[order]
-        post = view.posterior
-        ranker = module_on_device(self.ensemble, post.device)
-        h = torch.as_tensor(poses, dtype=torch.float32, device=post.device)
-        with torch.no_grad():
-            log_r = BoundRatios([ranker], post.planes)(
-                h, torch.ones(len(h), device=post.device), validate=True).cpu().numpy()
-        near = cloud_counts(view.points, poses, self.boxes, margin=self.margin)
         score = np.full(len(cands), np.nan)
-        score[order] = log_r - self.clearance * np.log1p(near)
+        score[order] = (self.log_ratios(view, poses)
+                        - self.clearance * np.log1p(self.near(view, poses)))
         cands.score = np.where(cands.passed, score, np.nan)
 
 
@@ -757,7 +777,7 @@ class ResolvedPlanner:
         return self.preset.digest(extra)
 
 
-def _model_presets(model: str | Path | None) -> tuple[str, dict[str, PlannerPreset], Path | None]:
+def model_presets(model: str | Path | None) -> tuple[str, dict[str, PlannerPreset], Path | None]:
     """``(default name, presets, model folder or None)`` of a model name or folder."""
     from inference.models_store import SHIPPED, shipped_model_dir
 
@@ -791,15 +811,19 @@ def resolve_planner(model: str | Path | None = "packed_6dof", preset: str | None
         except (OSError, ValueError, AttributeError):
             named = None  # read_preset_file names the problem
         model = named if isinstance(named, str) else model
-        _, presets, root = _model_presets(model)
+        _, presets, root = model_presets(model)
         _, chosen = read_preset_file(preset_file, presets)
     else:
-        default, presets, root = _model_presets(model)
+        default, presets, root = model_presets(model)
         name = default if preset is None else preset
         if name not in presets:
             raise PresetError(f"no preset {name!r} of {model or 'packed_6dof'} (presets: "
                               f"{', '.join(presets)})")
         chosen = presets[name]
+    if root is None and chosen.needs_model:
+        raise PresetError(f"preset {chosen.name!r}: the proposer {chosen.proposer!r} reads a "
+                          "trained model, and the heuristic has none (its proposer is "
+                          "'heuristic')")
     ranker = None
     if chosen.ranker is not None:
         ranker = Path(chosen.ranker)
@@ -855,8 +879,10 @@ class ProtocolPlanner:
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         res = self.result = self.planner.plan_cloud(points, rng)
         c = res.chosen
+        scored = np.isfinite(res.score)
         self.last = {"candidates": int(len(res.candidates)), "passed": int(res.passed.sum()),
-                     "declined": res.declined,
+                     "declined": res.declined, "ranked": int(scored.sum()),
+                     "top_score": float(res.score[scored].max()) if scored.any() else None,
                      **{f"seconds_{k}": float(v) for k, v in res.seconds.items()}}
         if c is not None:
             self.last.update(chosen_stage=str(res.stage[c]), chosen_reason=str(res.reason[c]),

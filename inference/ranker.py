@@ -1,24 +1,26 @@
-"""A ranking round: the checked planner's own candidates, labelled by the simulator.
+"""A ranking round: the planner's own candidates, labelled by the simulator.
 
 SNRE's rounds learn p(S=1 | h, P) where their proposals put grasps: p_0 and the tempered
-posterior. The planner does not execute draws of either: it executes the first of the 20 MAP
-candidates that the collision check leaves, refined by gradient ascent and backed off along
-their approach. Some candidate of that list lifts an object in nearly every view, the first
-one in about four of five (BENCHMARKS.md, "Re-ranking the checked candidates"): what misses is
-the order among them.
+posterior. The planner does not execute draws of either: it executes one of the MAP's refined
+candidates (and their top-down copies) that its checks pass, backed off along their approach.
+Some candidate of that list lifts an object in nearly every view, the first one in about four
+of five (BENCHMARKS.md, "Re-ranking the checked candidates"): what misses is the order among
+them.
 
 This module learns that order where the planner works:
 
-* :func:`collect` runs clutter-removal rounds on *training* objects with the learned 6-DoF
-  planner behind the check, executes every checked candidate of every view in the simulator
-  (each from the same state, the strict contact rule), then executes the check's first choice
-  and goes on. One file per round (``<scenario>/round<r>.npz``, written under a temporary name
-  and renamed), so a killed collection resumes.
+* :func:`collect` runs clutter-removal rounds on *training* objects with the pipeline of the
+  preset that uses the ranker (:mod:`inference.pipeline`: its proposers and checks, the ranker
+  left out), executes every candidate of every view in the simulator (each from the same
+  state, the strict contact rule), then executes the pipeline's choice and goes on. One file
+  per round (``<scenario>/round<r>.npz``, written under a temporary name and renamed), so a
+  killed collection resumes.
 * :func:`train_ranker` trains a ratio ensemble r̂_c on those views (the networks and loss of
   :func:`inference.nre.train_ensemble`): within a view all candidates come from the same
   proposal, so r̂_c orders them as p(S=1 | h, P) does.
-* :class:`RankedCheckedPlanner` reorders the checked candidates by r̂_c: those the check passed
-  (free or backed off) by the ranker's log ratio, the flagged ones after them.
+* the ranking stage of a preset (``"ranker": "ranker.pt"``,
+  :class:`inference.pipeline.RankerScore`) orders the passed candidates by r̂_c less a
+  clearance term.
 
     python -m inference.ranker collect --objects ../shared/assets/vgn/pile --scenario packed \\
         --rounds 0:200 --out runs/ranker/data
@@ -36,16 +38,15 @@ from typing import Any
 
 import numpy as np
 
-from sbi_grasp.collision import carried_facts, cloud_counts
-
 __all__ = ["collect", "load_views", "train_ranker", "load_ranker", "shipped_ranker",
-           "occupancy_digest", "check_ranker_model", "RankedCheckedPlanner", "RANK_SEED",
+           "occupancy_digest", "check_ranker_model", "RANK_SEED",
            "CLEARANCE_MARGIN", "CLEARANCE_WEIGHT", "abstained_rounds"]
 
 #: The root seed of the collection's rounds (apart from evaluation's seeds 0, 1, ...).
 RANK_SEED = 1000
-#: The clearance term of :class:`RankedCheckedPlanner`: how far (m) around the hand's swept boxes
-#: cloud points count as near, and the weight of ``log(1 + near)`` against the log ratio.
+#: The clearance term of the ranking stage (:class:`inference.pipeline.RankerScore`): how far
+#: (m) around the hand's swept boxes cloud points count as near, and the weight of
+#: ``log(1 + near)`` against the log ratio.
 CLEARANCE_MARGIN, CLEARANCE_WEIGHT = 0.005, 0.3
 #: Status of a checked candidate: predicted free, backed off to a free pose, still flagged.
 FREE, BACKED_OFF, FLAGGED = 0, 1, 2
@@ -119,9 +120,9 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     torch.set_num_threads(1)
     model = "packed_6dof" if model_dir is None else model_dir
     if preset is None:
-        from inference.pipeline import _model_presets
+        from inference.pipeline import model_presets
 
-        _, presets, _ = _model_presets(model)
+        _, presets, _ = model_presets(model)
         preset = "pile" if scenario == "pile" and "pile" in presets else "default"
     chosen = resolve_planner(model, preset)
     unranked = dataclasses.replace(chosen.preset, ranker=None, ranker_min_score=None)
@@ -313,123 +314,10 @@ def shipped_ranker() -> Path:
     return shipped_model_dir("packed_6dof") / "ranker.pt"
 
 
-class RankedCheckedPlanner:
-    """The collision check's candidates reordered by a ranking ensemble's log ratio.
-
-    Args:
-        check: a :class:`~sbi_grasp.collision.CollisionCheckedPlanner` over a planner built on
-            a trained run (:mod:`inference.planner`: its ``encoded`` view is reused).
-        ranker: the ensemble of :func:`train_ranker` (or a path to it).
-        clearance_margin, clearance_weight: the clearance term (below); ``clearance_weight=0``
-            orders by the log ratio alone.
-        min_score: ``None`` (the default) always returns the candidates. A number makes the
-            planner decline the view, returning no grasp, when its first choice scores below
-            it or no candidate passed the check. Clutter removal then ends the round
-            (``no_grasp``), as VGN's protocol ends a round when no grasp clears its network's
-            quality threshold. :func:`abstained_rounds` computes the same rounds from a run
-            without a threshold, for any threshold.
-
-    The candidates the check passed (predicted free or backed off to a free pose) go first, by
-    ``log r̂_c(h, P) - clearance_weight · log(1 + near(h))``, highest first, where ``near`` counts
-    the cloud points within ``clearance_margin`` of the hand's swept boxes
-    (:func:`~sbi_grasp.collision.cloud_counts`); the flagged ones follow in the check's order.
-    The ranker reads occupancy planes of 7.5 mm voxels and cannot tell a hand that passes an
-    object by 2 mm from one that clears it by a centimetre; the cloud can. The two constants
-    were chosen on collected views of training objects (rounds 320–399) and confirmed on
-    others (rounds 400–699): BENCHMARKS.md, "The clearance term".
-
-    Attributes:
-        last: the check's scalars but those about its first choice, plus ``rank_pick`` (the
-            check's place of the first returned candidate), ``rank_near`` (the first choice's
-            ``near``), ``rank_score`` (its score), ``rank_passed`` (how many candidates
-            passed the check), ``rank_abstained`` (whether ``min_score`` declined the view) and
-            ``rank_seconds``.
-    """
-
-    def __init__(self, check, ranker, *, clearance_margin: float = CLEARANCE_MARGIN,
-                 clearance_weight: float = CLEARANCE_WEIGHT,
-                 min_score: float | None = None) -> None:
-        if min_score is not None and not np.isfinite(min_score):
-            raise ValueError(f"min_score must be a finite score or None, got {min_score}")
-        if not (np.isfinite(clearance_margin) and clearance_margin >= 0):
-            raise ValueError(f"clearance_margin must be a non-negative distance, got "
-                             f"{clearance_margin}")
-        if not (np.isfinite(clearance_weight) and clearance_weight >= 0):
-            raise ValueError(f"clearance_weight must be non-negative, got {clearance_weight}")
-        if isinstance(ranker, str | os.PathLike):
-            ranker = load_ranker(ranker)
-        occupancy = getattr(getattr(check, "planner", None), "occupancy", None)
-        if occupancy is None:
-            raise ValueError("the ranker reorders a collision check over a planner built on a "
-                             "trained run (one with an occupancy network)")
-        check_ranker_model(ranker, occupancy)
-        self.check, self.ranker = check, ranker
-        self.clearance_margin, self.clearance_weight = float(clearance_margin), \
-            float(clearance_weight)
-        self.min_score = None if min_score is None else float(min_score)
-        self.name = f"{getattr(check, 'name', type(check).__name__)} + ranker"
-        self.occupancy = getattr(check, "occupancy", None)
-        self.last: dict = {}
-
-    def near(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
-        """Cloud points within ``clearance_margin`` of each grasp's swept boxes: ``(K,)``."""
-        return cloud_counts(points, grasps, getattr(self.check, "boxes", None),
-                            margin=self.clearance_margin)
-
-    def scores(self, points: np.ndarray, grasps: np.ndarray) -> np.ndarray:
-        """The ranker's log ratio of ``grasps (K, 7)`` in the view ``points``: ``(K,)``. The
-        planes the planner encoded for ``points`` are reused."""
-        import torch
-
-        from inference.posterior import module_on_device
-        from sbi_grasp.nets.ratio import BoundRatios, RatioEnsemble
-
-        post = self.check.planner.encoded(points)
-        ranker = module_on_device(self.ranker, post.device)
-        if not isinstance(ranker, RatioEnsemble):
-            ranker = RatioEnsemble([ranker])
-        h = torch.as_tensor(np.asarray(grasps), dtype=torch.float32, device=post.device)
-        with torch.no_grad():
-            bound = BoundRatios([ranker], post.planes)
-            return bound(h, torch.ones(len(h), device=post.device), validate=True).cpu().numpy()
-
-    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        grasps = np.asarray(self.check.plan(points, rng))
-        facts = getattr(self.check, "last", {})
-        self.last = carried_facts(facts)
-        if len(grasps) == 0:
-            return grasps
-        t0 = time.perf_counter()
-        hits, moved = facts["collides"], facts["backoff"]
-        passed = facts["passes"][facts["order"]]
-        near = self.near(points, grasps)
-        score = self.scores(points, grasps) - self.clearance_weight * np.log1p(near)
-        good = np.flatnonzero(passed)
-        good = good[np.argsort(-score[good], kind="stable")]
-        order = np.concatenate([good, np.flatnonzero(~passed)])
-        first = facts["order"][order[0]]  # the planner's index of the first choice
-        empty = facts.get("empty")
-        chosen = ("empty" if empty is not None and empty[first] else "free" if not hits[first]
-                  else "backed_off" if np.isfinite(moved[first]) else "flagged")
-        self.last.update(rank_pick=int(order[0]), rank_near=int(near[order[0]]),
-                         rank_score=float(score[order[0]]), rank_passed=int(len(good)),
-                         rank_seconds=time.perf_counter() - t0,
-                         chosen=chosen)
-        abstain = self.min_score is not None and (
-            len(good) == 0 or score[order[0]] < self.min_score)
-        self.last["rank_abstained"] = bool(abstain)
-        return grasps[:0] if abstain else grasps[order]
-
-    def close(self) -> None:
-        close = getattr(self.check, "close", None)
-        if close is not None:
-            close()
-
-
 def abstained_rounds(rounds: list[dict[str, Any]], min_score: float) -> list[dict[str, Any]]:
-    """The rounds a :class:`RankedCheckedPlanner` with ``min_score`` gives, from the rounds of
-    one without it (the ``rounds`` of an ``evaluate`` summary's seed, ``rank_score`` and
-    ``rank_passed`` in each attempt's ``info``).
+    """The rounds a ranked preset with ``ranker_min_score=min_score`` gives, from the rounds of
+    the same preset without it (the ``rounds`` of an ``evaluate`` summary's seed; ``top_score``
+    and ``ranked``, the best score and the candidates scored, in each attempt's ``info``).
 
     Declining a view ends the round before that attempt, and everything before it is the same
     (same scenes, views and draws), so each round is cut at its first attempt whose first
@@ -445,10 +333,10 @@ def abstained_rounds(rounds: list[dict[str, Any]], min_score: float) -> list[dic
         cut = len(attempts)
         for i, a in enumerate(attempts):
             info = a.get("info") or {}
-            if "rank_score" not in info or "rank_passed" not in info:
-                raise ValueError(f"round {r.get('round')} attempt {i} has no rank_score: a "
-                                 "run of a ranked planner (evaluate --ranker) is needed")
-            if info["rank_passed"] == 0 or info["rank_score"] < min_score:
+            if "top_score" not in info or "ranked" not in info:
+                raise ValueError(f"round {r.get('round')} attempt {i} has no top_score: a "
+                                 "run of a ranked preset (one with a ranker) is needed")
+            if info["ranked"] == 0 or info["top_score"] < min_score:
                 cut = i
                 break
         record = RoundRecord.from_dict(r)
@@ -462,7 +350,7 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m inference.ranker", description=__doc__.split(
         "\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
-    c = sub.add_parser("collect", help="label every checked candidate on training scenes")
+    c = sub.add_parser("collect", help="label every candidate on training scenes")
     c.add_argument("--objects", required=True, help="object set (its train split is used)")
     c.add_argument("--scenario", choices=("packed", "pile"), default="packed")
     c.add_argument("--rounds", default="0:100", help="first:last (last excluded)")
@@ -470,6 +358,9 @@ def main(argv=None) -> None:
     c.add_argument("--allow-contact", action="store_true",
                    help="label under VGN's contact rule (a touching approach still closes)")
     c.add_argument("--model-dir", default=None)
+    c.add_argument("--preset", default=None,
+                   help="the preset whose stages make the candidates (default: the model's "
+                        "default in packed scenes, its pile preset in piles)")
     c.add_argument("--out", required=True)
     t = sub.add_parser("train", help="train the ranking ensemble on collected views")
     t.add_argument("data", nargs="+", help="collection folders")
@@ -489,7 +380,8 @@ def main(argv=None) -> None:
 
     if args.cmd == "collect":
         collect(args.out, objects=args.objects, scenario=args.scenario, rounds=span(args.rounds),
-                seed=args.seed, allow_contact=args.allow_contact, model_dir=args.model_dir)
+                seed=args.seed, allow_contact=args.allow_contact, model_dir=args.model_dir,
+                preset=args.preset)
     else:
         s = train_ranker(args.data, args.out, model_dir=args.model_dir, rounds=spans(args.rounds),
                          members=args.members, epochs=args.epochs)

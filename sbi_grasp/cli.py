@@ -439,10 +439,10 @@ def evaluate(planners, rounds, seeds, first_seed, n_objects, objects, split, sce
     variants = factory.variants(planners)
     wide = [v.key for v in variants if (v.preset or {}).get("width_check")]
     if wide and scenario == "pile":
-        click.echo(f"warning: {', '.join(wide)} use the width check, which reads the top under "
-                   "a grasp as one object; in pile scenes touching objects' tops read as one "
+        click.echo(f"warning: the width check of {', '.join(wide)} reads the top under a "
+                   "grasp as one object; in pile scenes touching objects' tops read as one "
                    "wide top, and declined views leave objects on the table (the pile preset "
-                   "leaves it out)", err=True)
+                   "leaves the check out)", err=True)
     stamp = {"oracle_candidates": oracle_candidates, "hand": str(panda_hand().urdf)}
     if oracle_from is not None:
         stamp["oracle_from"] = oracle_from

@@ -14,13 +14,14 @@ grasp ``h = (x, q)`` is predicted to collide when
 * a corner of a swept box lies below the table top (the table is a known plane).
 
 :func:`cloud_counts` counts those points with the boxes grown by a margin: how much of the cloud
-a hand that passes the check still passes close to (:class:`inference.ranker.RankedCheckedPlanner`
-weighs it against its ranker).
+a hand that passes the check still passes close to (the ranking stage of a planner,
+:class:`inference.pipeline.RankerScore`, weighs it against its ranker).
 
 What closes on nothing can be predicted the same way: the box between the open fingers'
 inner faces (:func:`closing_region`) is what they close on, and a grasp with no cloud point in
 it (:func:`closing_counts`) closes, as far as the camera shows, on nothing (the outcome
-``empty``). :class:`CollisionCheckedPlanner` fails such candidates when given ``empty_points``.
+``empty``). The empty check of a planner (:class:`inference.pipeline.EmptyCheck`) fails such
+candidates.
 
 What the camera did not see (the far side of objects, objects behind others) is not in the
 cloud. The occupancy network completes the shapes from the cloud (it is what p(o | h, P) reads),
@@ -29,20 +30,18 @@ filled with a grid of points (spacing ``spacing``), those inside the workspace c
 the table are queried, and a grasp is predicted to collide when at least ``min_points`` of them
 have an occupancy probability of ``threshold`` or more. The occupancy query is passed in as a
 callable ``(cloud (M, 3), queries (Q, 3)) -> probabilities (Q,)``, so this module does not
-depend on the networks; the planners of :mod:`inference.planner` that hold an occupancy network
-offer it as ``occupancy_probability(points, queries)``.
+depend on the networks; a planner's view of a trained model offers it
+(:meth:`inference.pipeline.View.occupancy_probability`).
 
-:class:`CollisionCheckedPlanner` applies the checks to any planner: the predicted-free
-candidates come first, in the planner's order, then the others. A flagged candidate is first
-backed off: moved back along its approach axis (``x - d z_h``, ``d`` in steps of
-``backoff_step`` up to ``backoff``) to the nearest pose predicted free, which keeps its
-orientation and its line of approach. A MAP refined against a learned success probability that
-rises towards the table ends a few millimetres too low on thin, flat objects, its fingertips in
-the table; backing off by the median 7.5 mm such a grasp needs turns it into one the hand can
-close. The backed-off candidates follow the free ones, the shortest move first (it stays
-nearest to what the planner chose; on held-out packed scenes this order lifted GSR by +4.3
-[+1.5, +7.3] points over the planner's, BENCHMARKS.md), and those that no step frees come
-last.
+:func:`back_off_to_free` repairs flagged candidates: each is moved back along its approach axis
+(``x - d z_h``, ``d`` in steps of ``backoff_step`` up to ``backoff``) to the nearest pose
+predicted free, which keeps its orientation and its line of approach. A MAP refined against a
+learned success probability that rises towards the table ends a few millimetres too low on
+thin, flat objects, its fingertips in the table; backing off by the median 7.5 mm such a grasp
+needs turns it into one the hand can close. A planner's collision stage
+(:class:`inference.pipeline.CollisionCheck`) puts the backed-off candidates after the free ones,
+the shortest move first (it stays nearest to what the planner chose; on held-out packed scenes
+this order lifted GSR by +4.3 [+1.5, +7.3] points over the planner's, BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -57,8 +56,8 @@ from sbi_grasp.sim.hand import PANDA_INNER_GAP
 
 __all__ = ["hand_boxes", "cloud_collisions", "swept_collisions", "cloud_counts",
            "closing_region", "closing_counts", "EMPTY_POINTS", "swept_points",
-           "occupancy_collisions", "backed_off", "back_off_to_free", "CollisionCheckedPlanner",
-           "OccupancyQuery"]
+           "occupancy_collisions", "backed_off", "back_off_to_free", "OccupancyQuery",
+           "MAX_TOP_WIDTH", "MAX_CLOSING_TILT", "BACKOFF", "BACKOFF_STEP"]
 
 #: ``(cloud (M, 3), queries (Q, 3)) -> (Q,)`` occupancy probabilities of the scene seen as cloud.
 OccupancyQuery = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -70,7 +69,7 @@ _CHUNK = 2_000_000
 #: Defaults of the back-off of flagged candidates: the longest move and its step (m).
 BACKOFF, BACKOFF_STEP = 0.03, 0.0025
 #: Cloud points between the open fingers below which a grasp is predicted to close on nothing
-#: (``CollisionCheckedPlanner(empty_points=...)``, ``evaluate --empty-check``).
+#: (the empty check of a planner preset, :class:`inference.pipeline.EmptyCheck`).
 EMPTY_POINTS = 1
 
 
@@ -363,235 +362,9 @@ def occupancy_collisions(occupancy: OccupancyQuery, points: Any, grasps: Any,
     return occupied.sum(-1) >= min_points
 
 
-def carried_facts(last: dict) -> dict:
-    """The scalar facts of a wrapped planner's ``last`` that a planner reordering its
-    candidates passes on: all but those about its first choice (``chosen*``), stale there."""
-    return {k: v for k, v in last.items()
-            if (np.isscalar(v) or v is None) and not k.startswith("chosen")}
-
-
-class CollisionCheckedPlanner:
-    """Any planner with its candidates reordered: predicted-free first.
-
-    A candidate is predicted to collide when :func:`cloud_collisions` flags it or, with an
-    occupancy query, :func:`occupancy_collisions` does.
-
-    Args:
-        planner: a planner (``plan(points, rng) -> (K, 7)`` ranked best first).
-        urdf: the hand whose boxes are checked (``None``: the default hand).
-        min_points: as :func:`cloud_collisions`.
-        occupancy: the occupancy query (:data:`OccupancyQuery`); ``None`` takes the wrapped
-            planner's ``occupancy_probability`` method when it has one (the planners of
-            :mod:`inference.planner` built on a trained run do); ``False`` checks the cloud
-            only.
-        occupancy_threshold, occupancy_points, occupancy_inset, spacing: ``threshold``,
-            ``min_points``, ``inset`` and ``spacing`` of :func:`occupancy_collisions`.
-        backoff, backoff_step: the longest move of a flagged candidate back along its
-            approach axis and its step (module notes); ``backoff=0`` only reorders.
-        empty_points: with a positive value, candidates (after any back-off) with fewer cloud
-            points than this between the open fingers (:func:`closing_counts`) are predicted
-            to close on nothing: they do not pass and come last; 0 (the default) leaves them
-            be.
-
-    Attributes:
-        last: of the last plan, ``collides`` (bool per candidate, in the planner's order, as
-            planned), ``cloud`` and ``occupancy`` (each check's own flags; ``None`` without a
-            query), ``backoff`` (distance each candidate was moved, ``nan`` where no step
-            freed a flagged one), ``first_choice_free``, ``free`` (candidates predicted free
-            as planned), ``backed_off`` (flagged ones a back-off freed), ``passed`` (the two
-            together: the first ``passed`` returned candidates), ``chosen``, what the
-            first returned candidate is (``"free"``, ``"backed_off"``, ``"flagged"`` or
-            ``"empty"``), ``chosen_backoff``, how far it was moved (``None`` when flagged),
-            ``order``, the planner's index of each returned candidate, ``empty`` (bool
-            per candidate, in the planner's order, after any back-off; ``None`` without
-            ``empty_points``) and ``passes`` (bool per candidate, in the planner's order:
-            predicted free, or freed by a back-off, and not empty).
-    """
-
-    def __init__(self, planner: Any, urdf: str | None = None, *, min_points: int = 3,
-                 occupancy: OccupancyQuery | bool | None = None,
-                 occupancy_threshold: float = OCCUPANCY_THRESHOLD,
-                 occupancy_points: int = OCCUPANCY_POINTS, occupancy_inset: float = OCCUPANCY_INSET,
-                 spacing: float = 0.01, backoff: float = BACKOFF,
-                 backoff_step: float = BACKOFF_STEP, empty_points: int = 0) -> None:
-        if not (np.isfinite(backoff) and backoff >= 0):
-            raise ValueError(f"backoff must be a non-negative distance, got {backoff}")
-        if not (np.isfinite(backoff_step) and backoff_step > 0):
-            raise ValueError(f"backoff_step must be a positive distance, got {backoff_step}")
-        if isinstance(empty_points, bool) or not isinstance(empty_points, int) or empty_points < 0:
-            raise ValueError(f"empty_points must be a non-negative int, got {empty_points!r}")
-        self.planner = planner
-        self.boxes = hand_boxes(urdf)
-        self.empty_points = empty_points
-        self.min_points = min_points
-        if occupancy is None:
-            occupancy = getattr(planner, "occupancy_probability", None)
-        elif occupancy is True:
-            occupancy = getattr(planner, "occupancy_probability", None)
-            if occupancy is None:
-                raise ValueError(f"planner {getattr(planner, 'name', planner)!r} has no "
-                                 "occupancy_probability; pass the occupancy query itself")
-        elif occupancy is not False and not callable(occupancy):
-            raise TypeError("occupancy must be a callable, True, False or None, got "
-                            f"{type(occupancy).__name__}")
-        self.occupancy = occupancy or None
-        self.occupancy_threshold = occupancy_threshold
-        self.occupancy_points = occupancy_points
-        self.occupancy_inset = occupancy_inset
-        self.spacing = spacing
-        self.backoff, self.backoff_step = float(backoff), float(backoff_step)
-        check = "cloud + occupancy check" if self.occupancy is not None else "cloud check"
-        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + {check}"
-        self.last: dict = {}
-
-    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        grasps = np.asarray(self.planner.plan(points, rng))
-        if len(grasps) == 0:
-            return grasps
-        cloud, occupied = self._flags(points, grasps)
-        hits = cloud if occupied is None else cloud | occupied
-        moved = np.where(hits, np.nan, 0.0)
-        out = grasps.copy()
-        if hits.any() and self.backoff > 0:
-            flagged = np.flatnonzero(hits)
-            fixed, dist = self._back_off(points, grasps[flagged])
-            found = np.isfinite(dist)
-            out[flagged[found]] = fixed[found]
-            moved[flagged] = dist
-        repaired = hits & np.isfinite(moved)
-        empty = (closing_counts(points, out, self.boxes) < self.empty_points
-                 if self.empty_points else np.zeros(len(out), dtype=bool))
-        free, repaired = ~hits & ~empty, repaired & ~empty
-        rep = np.flatnonzero(repaired)
-        rep = rep[np.argsort(moved[rep], kind="stable")]  # the shortest move first
-        order = np.concatenate([np.flatnonzero(free), rep,
-                                np.flatnonzero(hits & ~repaired & ~empty), np.flatnonzero(empty)])
-        chosen = ("free" if free.any() else "backed_off" if repaired.any() else
-                  "flagged" if not empty.all() else "empty")
-        self.last = {"collides": hits, "cloud": cloud, "occupancy": occupied, "backoff": moved,
-                     "empty": empty if self.empty_points else None, "passes": free | repaired,
-                     "first_choice_free": not bool(hits[0]), "free": int(free.sum()),
-                     "backed_off": int(repaired.sum()), "passed": int((free | repaired).sum()),
-                     "chosen": chosen,
-                     "chosen_backoff": (float(moved[order[0]]) if np.isfinite(moved[order[0]])
-                                        else None),
-                     "order": order}
-        return out[order]
-
-    def _flags(self, points: np.ndarray,
-               grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Each check's flags of ``grasps``: the cloud and table, and the occupancy (or None)."""
-        cloud = cloud_collisions(points, grasps, self.boxes, min_points=self.min_points)
-        if self.occupancy is None:
-            return cloud, None
-        occupied = occupancy_collisions(
-            self.occupancy, points, grasps, self.boxes, spacing=self.spacing,
-            inset=self.occupancy_inset, threshold=self.occupancy_threshold,
-            min_points=self.occupancy_points)
-        return cloud, occupied
-
-    def _back_off(self, points: np.ndarray, grasps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return back_off_to_free(
-            points, grasps, self.boxes, occupancy=self.occupancy, backoff=self.backoff,
-            backoff_step=self.backoff_step, min_points=self.min_points, spacing=self.spacing,
-            occupancy_inset=self.occupancy_inset, occupancy_threshold=self.occupancy_threshold,
-            occupancy_points=self.occupancy_points)
-
-    def close(self) -> None:
-        close = getattr(self.planner, "close", None)
-        if close is not None:
-            close()
-
-
-#: The widest top :class:`WidthCheckedPlanner` lets the Panda hand close across: its inner gap
-#: (0.0777 m) less 2 mm on each side.
+#: The widest top the width check (:class:`inference.pipeline.WidthCheck`) lets the Panda hand
+#: close across: its inner gap (0.0777 m) less 2 mm on each side.
 MAX_TOP_WIDTH = round(PANDA_INNER_GAP - 2 * 0.002, 6)
-#: Closings further than this (degrees) off the horizontal are not checked by
-#: :class:`WidthCheckedPlanner`: they close across a lying object's thickness, not a top.
+#: Closings further than this (degrees) off the horizontal are not width-checked: they close
+#: across a lying object's thickness, not a top.
 MAX_CLOSING_TILT = 60.0
-
-
-class WidthCheckedPlanner:
-    """Any planner that skips candidates on objects too wide for the hand to close across.
-
-    For the wrapped planner's candidates in its order, the width of the top of what each one
-    aims at (:func:`sbi_grasp.perception.top_width` at its TCP) is compared with
-    ``max_width``; the first candidate whose object is narrow enough (or whose closing axis
-    is more than ``max_closing_tilt`` off the horizontal: it closes across a lying object's
-    thickness, not across a top) goes first, the skipped ones last. A candidate whose TCP lies
-    over a top already found too wide (within ``link`` of its points) is skipped without
-    measuring again: it aims at the same object, and the width measured from another TCP
-    differs only by what the camera shows of it. With ``candidates`` (a fact of the wrapped
-    planner's ``last``, e.g. ``"passed"`` of :class:`CollisionCheckedPlanner`, carried on by
-    the ranked planner: how many of its first candidates passed its checks) only those are
-    read. When none of them is narrow enough the planner declines the view and returns no
-    grasp, which ends a clutter-removal round: an object wider than the open hand in every
-    direction cannot be lifted, and the camera sees at most its width. A view with no
-    candidate to read (none planned, or none passed) is returned as planned.
-
-    Attributes:
-        last: the wrapped planner's scalar facts and ``width_first`` (the width of the first
-            choice's top, ``nan`` without points there), ``width_skipped`` (candidates skipped)
-            and ``width_declined``.
-    """
-
-    def __init__(self, planner: Any, *, max_width: float = MAX_TOP_WIDTH,
-                 max_closing_tilt: float = MAX_CLOSING_TILT, candidates: str | None = None,
-                 link: float = 0.006) -> None:
-        if not (np.isfinite(max_width) and max_width > 0):
-            raise ValueError(f"max_width must be a positive width, got {max_width}")
-        if not 0 <= max_closing_tilt <= 90:
-            raise ValueError(f"max_closing_tilt is an angle in [0, 90] degrees, got "
-                             f"{max_closing_tilt}")
-        if not (np.isfinite(link) and link > 0):
-            raise ValueError(f"link must be a positive distance, got {link}")
-        self.planner, self.max_width = planner, float(max_width)
-        self.max_closing_tilt, self.candidates = float(max_closing_tilt), candidates
-        self.link = float(link)
-        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + width check"
-        self.occupancy = getattr(planner, "occupancy", None)
-        self.last: dict = {}
-
-    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        from sbi_grasp.geometry import quat_to_matrix
-        from sbi_grasp.perception import top_width
-
-        grasps = np.asarray(self.planner.plan(points, rng))
-        inner = dict(getattr(self.planner, "last", None) or {})
-        inner.update(getattr(self.planner, "last_info", None) or {})
-        self.last = carried_facts(inner)
-        n = len(grasps)
-        if self.candidates is not None:
-            n = min(n, int(self.last.get(self.candidates, n)))
-        if n == 0:  # nothing to read (no grasp, or none passed the wrapped checks): as planned
-            self.last.update(width_first=float("nan"), width_skipped=0, width_declined=False)
-            return grasps
-        across = np.abs(quat_to_matrix(grasps[:n, 3:])[:, 2, 1]) <= np.sin(
-            np.radians(self.max_closing_tilt))
-        first, width, wide = None, float("nan"), []  # wide: the tops found too wide
-        for i in range(n):
-            if not across[i]:
-                first, width = i, float("nan")
-                break
-            if any(np.min(np.linalg.norm(top[:, :2] - grasps[i, :2], axis=1)) <= self.link
-                   for top in wide):
-                continue  # over a top already found too wide: the same object
-            width, top = top_width(points, grasps[i, :3], link=self.link, return_top=True)
-            if not width > self.max_width:  # narrow enough, or nothing seen there
-                first = i
-                break
-            wide.append(top)
-        self.last.update(width_first=width if first is not None else float("nan"),
-                         width_skipped=int(n if first is None else first),
-                         width_declined=first is None)
-        if first is None:
-            return grasps[:0]
-        if first == 0:  # the first choice stands, and with it what the wrapped planner says of it
-            self.last.update({k: v for k, v in inner.items()
-                              if k.startswith("chosen") and (np.isscalar(v) or v is None)})
-        return np.concatenate([grasps[first:], grasps[:first]])
-
-    def close(self) -> None:
-        close = getattr(self.planner, "close", None)
-        if close is not None:
-            close()

@@ -13,26 +13,24 @@ into a scene the simulator can grasp in:
   short of it; lifted 1 mm above the table) and of those points, of mass ``density`` × hull
   volume and the benchmark's object friction; a table box lies under them.
 
-:class:`TwinCheckedPlanner` wraps a planner (usually the collision-checked MAP planner): it
-builds the twin of each view in a world of its own, executes every candidate there with the
-benchmark's hand dynamics (strict contact: a touch on the approach fails), and returns the
-candidates that lifted a body in the twin first, in the planner's order, then the others. What
+A planner's twin check (:class:`inference.pipeline.TwinCheck`, the preset key ``twin_check``)
+builds the twin of each view in a world of its own, executes its first passed candidates there
+with the benchmark's hand dynamics (strict contact: a touch on the approach fails), and fails
+those that lift no body in the twin. What
 the twin knows is only what the planner knows: the cloud and the completed shapes; masses are a
 guess from the volume, and a concave object is filled to its hull.
 """
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import numpy as np
 
-from sbi_grasp.collision import OccupancyQuery, carried_facts
+from sbi_grasp.collision import OccupancyQuery
 from sbi_grasp.geometry import TABLE_HEIGHT, WORKSPACE_SIZE
 
-__all__ = ["twin_scene", "TwinCheckedPlanner", "TWIN_DENSITY", "TWIN_VOXEL",
-           "TWIN_SETTLE_STEPS"]
+__all__ = ["twin_scene", "TWIN_DENSITY", "TWIN_VOXEL", "TWIN_SETTLE_STEPS"]
 
 #: Defaults of the twin: cell size (m) and density (kg/m³) of the completed shapes.
 TWIN_VOXEL, TWIN_DENSITY = 0.0075, 500.0
@@ -110,79 +108,3 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
         p.changeDynamics(body, -1, lateralFriction=friction)
         bodies.append(body)
     return bodies
-
-
-class TwinCheckedPlanner:
-    """A planner whose candidates that lift something in the view's twin go first.
-
-    Args:
-        planner: a planner (``plan(points, rng) -> (K, 7)`` ranked best first).
-        occupancy: the occupancy query; ``None`` takes the planner's ``occupancy_probability``
-            or, for a wrapped planner (the collision check), its ``occupancy``.
-        voxel, density: of :func:`twin_scene`.
-        max_candidates: the first candidates tried in the twin (the rest keep their place).
-        dynamics: the hand's ``finger_force``, ``lateral_friction`` and ``spinning_friction``
-            in the twin (default: the benchmark's, ``sbi_grasp.sim.scene.VGN_GRASP_DYNAMICS``).
-
-    Attributes:
-        last: of the last plan, ``twin_success`` (bool per tried candidate, in the planner's
-            order), ``twin_bodies`` (completed shapes in the twin), ``twin_lifts`` (candidates
-            that lifted one), ``chosen_twin`` (whether the first returned one did),
-            ``twin_pick`` (its place in the planner's order) and ``twin_seconds``, plus the
-            wrapped planner's own ``last`` scalars but those about its first choice.
-    """
-
-    def __init__(self, planner: Any, occupancy: OccupancyQuery | None = None, *,
-                 voxel: float = TWIN_VOXEL, density: float = TWIN_DENSITY,
-                 max_candidates: int = 20, dynamics: dict | None = None) -> None:
-        from sbi_grasp.sim.scene import VGN_GRASP_DYNAMICS
-
-        if occupancy is None:
-            occupancy = (getattr(planner, "occupancy_probability", None)
-                         or getattr(planner, "occupancy", None))
-        if not callable(occupancy):
-            raise ValueError(f"planner {getattr(planner, 'name', planner)!r} offers no "
-                             "occupancy query; pass one: the twin is built from it")
-        if isinstance(max_candidates, bool) or not isinstance(max_candidates, int) \
-                or max_candidates < 1:
-            raise ValueError(f"max_candidates must be a positive int, got {max_candidates!r}")
-        if not (np.isfinite(density) and density > 0):
-            raise ValueError(f"density must be positive, got {density}")
-        self.planner, self.occupancy = planner, occupancy
-        self.voxel, self.density, self.max_candidates = float(voxel), float(density), max_candidates
-        self.dynamics = dict(dynamics or VGN_GRASP_DYNAMICS)
-        self.name = f"{getattr(planner, 'name', type(planner).__name__)} + twin"
-        self.last: dict = {}
-
-    def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        from sbi_grasp.sim.gripper import GraspSimulator
-        from sbi_grasp.sim.world import World
-
-        grasps = np.asarray(self.planner.plan(points, rng))
-        self.last = carried_facts(getattr(self.planner, "last", {}))
-        if len(grasps) == 0:
-            return grasps
-        t0 = time.perf_counter()
-        tried = grasps[:self.max_candidates]
-        with World() as world:
-            bodies = twin_scene(world, self.occupancy, points, voxel=self.voxel,
-                                density=self.density)
-            if bodies:
-                world.step(TWIN_SETTLE_STEPS)
-                lifted = GraspSimulator(world).execute(tried, bodies, allow_contact=False,
-                                                       **self.dynamics).success.astype(bool)
-            else:
-                lifted = np.zeros(len(tried), dtype=bool)
-        ok = np.zeros(len(grasps), dtype=bool)
-        ok[:len(tried)] = lifted
-        order = np.concatenate([np.flatnonzero(ok), np.flatnonzero(~ok)])
-        self.last.update(twin_success=lifted, twin_bodies=len(bodies),
-                         twin_lifts=int(lifted.sum()), chosen_twin=bool(ok[order[0]]),
-                         twin_pick=int(order[0]),
-                         twin_seconds=time.perf_counter() - t0)
-        return grasps[order]
-
-    def close(self) -> None:
-        close = getattr(self.planner, "close", None)
-        if close is not None:
-            close()

@@ -6,8 +6,8 @@ trial restores the state: a copy of the world, not the world), and executes the 
 lifted an object. When none did, it executes its first candidate (the heuristic's grasp). It
 sees the simulator, so it bounds what a planner of the observed cloud can reach under the same
 scenes, views, dynamics and contact rule; it is not a planner a robot could run. Given a
-planner (``evaluate --oracle-from map6``), it tries that planner's ranked candidates first, so
-it bounds that planner too.
+planner (``evaluate --oracle-from packed_6dof:map``), it tries that planner's ranked candidates
+first, so it bounds that planner too.
 
 Candidates, in the order they are tried:
 

@@ -50,7 +50,7 @@ from sbi_grasp.sim.scene import DYNAMICS, SCENARIOS, check_dynamics, check_scena
 __all__ = ["Planner", "TrialPlanner", "FunctionPlanner", "ClutterConfig", "AttemptRecord",
            "RoundRecord", "SeedResult", "RoundStreams", "summarize_rounds", "run_round",
            "clutter_removal", "replay_run", "ReplayedAttempt", "STOP_REASONS", "SCENARIOS",
-           "DYNAMICS", "PLANNER_ERROR", "execute_in_place"]
+           "DYNAMICS", "PLANNER_ERROR", "execute_in_place", "observe_round_view"]
 
 STOP_REASONS = ("cleared", "empty_cloud", "no_grasp", "failures", "max_attempts")
 #: Outcome of an attempt whose planner raised.
@@ -400,6 +400,23 @@ def _observe(world, intr, noise, T_world_cam: np.ndarray, rng: np.random.Generat
 
     return point_cloud(noise.apply(render_depth(world, intr, T_world_cam), rng), intr.K,
                        T_world_cam, rng)
+
+
+def observe_round_view(config: ClutterConfig, streams: RoundStreams, objects=None) -> np.ndarray:
+    """The cloud ``(2048, 3)`` the first attempt of a round sees (its scene built in a world of
+    its own, its viewpoint and depth noise drawn from the round's streams), as a planner in
+    :func:`run_round` receives it."""
+    from sbi_grasp.sim.assets import object_set
+    from sbi_grasp.sim.camera import CameraIntrinsics, DexNoise, NoNoise, sample_viewpoint
+    from sbi_grasp.sim.world import World
+
+    if objects is None:
+        objects = object_set(config.objects, split=config.split)
+    noise = DexNoise() if config.depth_noise == "dex" else NoNoise()
+    with World() as world:
+        _build(world, objects, streams.scene(), config)
+        return _observe(world, CameraIntrinsics(), noise, sample_viewpoint(streams.view(0)),
+                        streams.noise(0))
 
 
 def _drop_fallen(scene) -> None:

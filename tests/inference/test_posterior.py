@@ -10,7 +10,6 @@ import pytest
 import torch
 
 from inference.models_store import load_trained
-from inference.planner import MapPlanner
 from inference.posterior import GraspPosterior
 from models.priors import GridProposal, OccupancyPrior, PriorSamplingWarning
 
@@ -209,22 +208,23 @@ def test_grid_proposal_density_is_exact_and_its_draws_follow_it(post):
 
 
 def test_the_paper_settings_stay_reachable(six, cloud):
-    ref = MapPlanner(six.occupancy, six.ratios, proposal="prior", num_steps=100, patience=None,
-                     lr=0.01, trace_free=False)
-    fast = MapPlanner(six.occupancy, six.ratios)
-    rng = np.random.default_rng(0)
-    g_ref, g_fast = ref.plan(cloud, rng), fast.plan(cloud, rng)
-    assert ref.last["steps"] == 100
-    assert fast.last["steps"] <= 30
-    assert g_ref.shape == g_fast.shape == (20, 7)
+    """The map-paper preset is the paper's MAP (exact p_0 candidates, 100 steps); the map
+    preset stops within 30."""
+    from inference.pipeline import MapProposer, resolve_planner
+
+    post = six.posterior(cloud)
+    runs = {name: post.map(seed=0, return_all=True,
+                           **MapProposer(resolve_planner("packed_6dof", name).preset).kwargs)
+            for name in ("map-paper", "map")}
+    assert runs["map-paper"]["steps"] == 100
+    assert runs["map"]["steps"] <= 30
+    assert runs["map-paper"]["grasps"].shape == runs["map"]["grasps"].shape == (20, 7)
     # Both find a high-density grasp: the MAP's log posterior is above every candidate's
     # start by construction; here both beat the best of 1800 prior draws unrefined.
-    post = six.posterior(cloud)
     c = post.sample_prior(1800, seed=1)
     with torch.no_grad():
         best_start = float(post.log_prob(c["x"], c["q"]).max())
-    assert float(ref.last["log_prob"]) > best_start - 0.5
-    assert float(fast.last["log_prob"]) > best_start - 0.5
+    assert all(float(r["log_prob"]) > best_start - 0.5 for r in runs.values())
 
 
 def test_the_trace_free_density_equals_the_models_trace(post):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -25,8 +26,8 @@ def test_demo_plans_with_the_shipped_model(tmp_path):
     out = tmp_path / "demo"
     res = _run(["demo", "--out", str(out), "--seed", "1"], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
-    assert "MAP of the 6-DoF model packed_6dof_topdown" in res.stdout
-    assert "grasp 0:" in res.stdout
+    assert "planner: packed_6dof:default" in res.stdout
+    assert "grasp 0:" in res.stdout and "passed the checks" in res.stdout
     png = out / "scene.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
@@ -34,17 +35,21 @@ def test_demo_plans_with_the_shipped_model(tmp_path):
 @pytest.mark.slow
 def test_short_evaluation_with_the_shipped_model(tmp_path):
     out = tmp_path / "eval.json"
-    res = _run(["evaluate", "--planner", "map6", "--planner", "heuristic", "--rounds", "2",
-                "--n-objects", "2", "--collision-check", "--out", str(out)], cwd=tmp_path)
+    res = _run(["evaluate", "--planner", "packed_6dof:checked", "--planner", "heuristic",
+                "--planner", "heuristic:bare", "--rounds", "2", "--n-objects", "2", "--out",
+                str(out)], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
     summary = json.loads(out.read_text())
     results = summary["results"]
-    assert results["heuristic+cc"]["planner"].endswith("+ cloud check")
-    assert summary["models"]["backoff"] == 0.03
-    checked = [a["info"] for x in results["map6+cc"]["seeds"][0]["rounds"] for a in x["attempts"]]
-    assert checked and all(i["chosen"] in ("free", "backed_off", "flagged") for i in checked)
-    assert all((i["chosen"] == "backed_off") == ((i["chosen_backoff"] or 0) > 0) for i in checked)
-    for name in ("map6", "heuristic", "map6+cc", "heuristic+cc"):
+    assert list(results) == ["packed_6dof:checked", "heuristic:default", "heuristic:bare"]
+    assert summary["planners"]["heuristic:default"]["preset"]["backoff"] == 0.03
+    assert results["heuristic:bare"]["preset"]["collision_check"] is False
+    checked = [a["info"] for x in results["packed_6dof:checked"]["seeds"][0]["rounds"]
+               for a in x["attempts"]]
+    assert checked and all(i["chosen_stage"] == "map" for i in checked)
+    # the chosen candidate passed the checks, or none did (the flagged fallback)
+    assert all(i["chosen_reason"] == "passed" or i["passed"] == 0 for i in checked)
+    for name in results:
         r = results[name]
         rounds = r["seeds"][0]["rounds"]
         assert len(rounds) == 2
@@ -76,19 +81,24 @@ def test_evaluation_workers_give_the_same_results(tmp_path):
     records = {}
     for workers in (1, 2):
         out = tmp_path / f"eval-{workers}.json"
-        res = _run(["evaluate", "--planner", "heuristic", "--collision-check", "--rounds", "2",
-                    "--seeds", "2", "--n-objects", "3", "--workers", str(workers), "--out",
-                    str(out)], cwd=tmp_path)
+        res = _run(["evaluate", "--planner", "heuristic:bare", "--planner", "heuristic",
+                    "--rounds", "2", "--seeds", "2", "--n-objects", "3", "--workers",
+                    str(workers), "--out", str(out)], cwd=tmp_path)
         assert res.returncode == 0, res.stderr[-2000:]
         results = json.loads(out.read_text())["results"]
-        assert set(results) == {"heuristic", "heuristic+cc"}
+        assert set(results) == {"heuristic:bare", "heuristic:default"}
         # Timings differ between runs; everything the simulator decided must not.
         records[workers] = {k: [[{**r, "attempts": [{f: a[f] for f in a if f != "plan_seconds"}
+                                                    | {"info": _untimed(a["info"])}
                                                     for a in r["attempts"]]}
                                  for r in seed["rounds"]] for seed in v["seeds"]]
                             for k, v in results.items()}
         assert all(len(v) == 2 for v in records[workers].values())
     assert records[1] == records[2]
+
+
+def _untimed(info: dict) -> dict:
+    return {k: v for k, v in info.items() if not k.startswith("seconds")}
 
 
 # ----------------------------------------------------------------------------- errors
@@ -173,7 +183,7 @@ def test_plan_names_a_corrupted_model_file(tmp_path):
     rng = np.random.default_rng(0)
     np.save(tmp_path / "cloud.npy", rng.uniform([0.12, 0.12, 0.07], [0.18, 0.16, 0.12],
                                                 (2048, 3)))
-    line = _one_error_line(_invoke(["plan", str(tmp_path / "cloud.npy"), "--model-dir",
+    line = _one_error_line(_invoke(["plan", str(tmp_path / "cloud.npy"), "--model",
                                     str(models)]))
     assert str(occ) in line and "corrupted" in line
 
@@ -182,7 +192,7 @@ def test_demo_gui_without_a_display_fails_at_once(tmp_path):
     line = _one_error_line(_invoke(["demo", "--gui", "--out", str(tmp_path)],
                                    env={"DISPLAY": None}))
     assert "$DISPLAY is not set" in line
-    line = _one_error_line(_invoke(["demo", "--gui", "--planner", "heuristic", "--out",
+    line = _one_error_line(_invoke(["demo", "--gui", "--model", "heuristic", "--out",
                                     str(tmp_path)], env={"DISPLAY": ":87"}))
     assert "no X server answers at $DISPLAY=':87'" in line
     assert not (tmp_path / "scene.png").exists()
@@ -193,7 +203,7 @@ def test_every_option_says_what_it_does():
 
     from sbi_grasp.cli import main
 
-    for name in ("simulate", "train", "plan", "demo", "report"):
+    for name in ("simulate", "train", "plan", "demo", "evaluate", "report"):
         for param in main.commands[name].params:
             if isinstance(param, click.Option):
                 assert param.help and len(param.help) > 10, f"{name} {param.opts}"
@@ -220,24 +230,54 @@ def test_simulate_progress_names_the_folder_and_pybullet_is_quiet(tmp_path):
 
 
 @pytest.mark.slow
-def test_plan_a_depth_image_from_the_demo_view(tmp_path):
+def test_plan_returns_the_grasp_evaluate_picks_for_the_demo_view(tmp_path):
+    """End to end: `sbi-grasp plan` on the view `demo --save-view` wrote returns exactly the
+    grasp that evaluate's planner for the same preset picks on that view with the same seed,
+    and that grasp is the best-scored passed candidate; from the depth image it is the one
+    `load_planner(...).plan_depth` returns."""
+    from inference.pipeline import EvaluationPlanners, load_planner
+
     view = tmp_path / "view"
-    res = _run(["demo", "--planner", "heuristic", "--out", str(tmp_path / "demo"),
+    res = _run(["demo", "--model", "heuristic", "--out", str(tmp_path / "demo"),
                 "--save-view", str(view)], cwd=tmp_path)
     assert res.returncode == 0, res.stderr[-2000:]
-    intrinsics = (view / "intrinsics.txt").read_text().strip()
-    pose = (view / "camera_pose.txt").read_text().strip()
-    for depth in ("depth.png", "depth.npy"):
-        res = _invoke(["plan", "--depth", str(view / depth), "--intrinsics", intrinsics,
-                       f"--camera-pose={pose}", "--samples", "0", "--out",
-                       str(tmp_path / "plan.npz")])
-        assert res.exit_code == 0, res.output
-        with np.load(tmp_path / "plan.npz") as f:
-            plan = dict(f)
-        assert plan["points"].shape == (2048, 3) and plan["grasp"].shape == (7,)
-        assert (plan["ranked"][:, 2] >= 0.05).all()
-        # The grasp is near the objects the camera saw (within the hand's reach of 10 cm).
-        assert np.linalg.norm(plan["points"] - plan["grasp"][:3], axis=1).min() < 0.1
+    res = _run(["plan", str(view / "cloud.npy"), "--seed", "3", "--out",
+                str(tmp_path / "cloud.npz")], cwd=tmp_path)
+    assert res.returncode == 0, res.stderr[-2000:]
+    with np.load(tmp_path / "cloud.npz") as f:
+        plan = dict(f)
+    for key in ("grasp", "candidates", "passed", "reason", "score", "preset", "preset_json"):
+        assert key in plan, key
+    assert str(plan["preset"]) == "default" and json.loads(str(plan["preset_json"]))["ranker"]
+    c = int(plan["chosen"])
+    np.testing.assert_array_equal(plan["grasp"], plan["candidates"][c])
+    assert plan["passed"][c] and str(plan["reason"][c]) == "passed"
+    assert plan["score"][c] == np.nanmax(plan["score"][plan["passed"]])
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as the command runs
+    try:
+        evaluated = EvaluationPlanners().build("packed_6dof")
+        picked = evaluated.plan(np.load(view / "cloud.npy"), np.random.default_rng(3))[0]
+        np.testing.assert_array_equal(picked, plan["grasp"])
+        intrinsics = (view / "intrinsics.txt").read_text().strip()
+        pose = (view / "camera_pose.txt").read_text().strip()
+        expected = load_planner().plan_depth(
+            np.load(view / "depth.npy"), [float(v) for v in intrinsics.split(",")],
+            [float(v) for v in pose.split(",")], seed=3)
+        for depth in ("depth.npy", "depth.png"):
+            res = _invoke(["plan", "--depth", str(view / depth), "--intrinsics", intrinsics,
+                           f"--camera-pose={pose}", "--seed", "3", "--out",
+                           str(tmp_path / "depth.npz")])
+            assert res.exit_code == 0, res.output
+            with np.load(tmp_path / "depth.npz") as f:
+                got = dict(f)
+            assert got["points"].shape == (2048, 3)
+            if depth == "depth.npy":
+                np.testing.assert_array_equal(got["grasp"], expected.grasp)
+            # the grasp is near the objects the camera saw (within the hand's reach of 10 cm)
+            assert np.linalg.norm(got["points"] - got["grasp"][:3], axis=1).min() < 0.1
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_demo_picture_is_readable():

@@ -1,8 +1,8 @@
 """The command-line paths that the end-to-end CLI tests leave out: ``--threads``, ``train``,
-``--model-dir`` with ``load_trained`` / ``export_run``, and the model planners of ``evaluate``.
+``--model`` with ``load_trained`` / ``export_run``, and the model planners of ``evaluate``.
 
 Commands run in-process through click's runner on small sizes with the shipped models (the
-planners) or the session's smoke run (``train``, ``--model-dir``).
+planners) or the session's smoke run (``train``, ``--model``).
 """
 
 import json
@@ -95,54 +95,50 @@ def test_plan_reads_the_model_dir(cli, smoke_run, tmp_path):
     np.save(tmp_path / "cloud.npy", rng.uniform([0.12, 0.12, 0.05], [0.18, 0.16, 0.12], (2048, 3)))
     model = export_run(smoke_run, tmp_path / "model")
     grasps = {}
-    for name, args in [("run", ["--model-dir", smoke_run]), ("exported", ["--model-dir", model]),
+    for name, args in [("run", ["--model", smoke_run]), ("exported", ["--model", model]),
                        ("shipped", [])]:
         out = tmp_path / f"{name}.npz"
-        res = cli("plan", tmp_path / "cloud.npy", "--samples", 0, "--seed", 0, "--out", out,
+        res = cli("plan", tmp_path / "cloud.npy", "--preset", "map", "--seed", 0, "--out", out,
                   *args)
         assert res.exit_code == 0, res.output
         grasps[name] = np.load(out)["grasp"]
     # The same networks from a run directory and from its export plan the same grasp; the
-    # shipped model (no --model-dir) is another network and plans another one.
+    # shipped model (no --model) is another network and plans another one.
     np.testing.assert_array_equal(grasps["run"], grasps["exported"])
     assert not np.allclose(grasps["run"], grasps["shipped"], atol=1e-3)
-    res = cli("plan", tmp_path / "cloud.npy", "--samples", 0, "--model-dir", tmp_path / "none")
-    assert res.exit_code != 0
+    res = cli("plan", tmp_path / "cloud.npy", "--model", tmp_path / "none")
+    assert res.exit_code != 0 and "no model" in res.output
 
 
-@pytest.mark.parametrize("planner, name", [
-    ("map4", "MAP 4-DoF"),
-    ("map6-topdown", "MAP 6-DoF (approach prior)"),
-    ("sample6", "posterior sample 6-DoF"),
-    ("best-uniform", "best of uniform (6-DoF posterior)"),
-    ("best-p0", "best of p0 (6-DoF posterior)"),
-])
-def test_evaluate_runs_each_model_planner(cli, tmp_path, planner, name):
-    """One clutter-removal round of one object: the planner is built from its shipped model,
-    plans, and its grasps are executed."""
+@pytest.mark.parametrize("planner", ["topdown_4dof", "packed_6dof_topdown", "packed_6dof:sample",
+                                     "packed_6dof:best-of-uniform", "packed_6dof:best-of-p0"])
+def test_evaluate_runs_each_model_planner(cli, tmp_path, planner):
+    """One clutter-removal round of one object: the planner is built from its shipped model and
+    preset, plans, and its grasps are executed."""
     out = tmp_path / "eval.json"
     res = cli("evaluate", "--planner", planner, "--rounds", 1, "--n-objects", 1,
               "--max-failures", 1, "--out", out)
     assert res.exit_code == 0, res.output
-    result = json.loads(out.read_text())["results"][planner]
-    assert result["planner"] == name
+    key = planner if ":" in planner else f"{planner}:default"
+    result = json.loads(out.read_text())["results"][key]
+    assert result["planner"] == key and result["spec"] == planner
     assert result["rounds"] == 1 and result["placed"] == 1
     assert 1 <= result["attempts"] and 0 <= result["successes"] <= result["attempts"]
     assert result["plan_seconds_median"] > 0
 
 
 def test_best_uniform_candidates_lie_above_the_table():
-    """``best-uniform`` ranks candidates of the package's one uniform proposal: positions above
-    the table (``uniform_positions``), never in the table or below it."""
-    from inference.planner import BestOfProposalPlanner
+    """``best-of-uniform`` ranks candidates of the package's one uniform proposal: positions
+    above the table (``uniform_positions``), never in the table or below it."""
+    from inference.pipeline import GraspPlanner, resolve_planner
     from sbi_grasp.geometry import TABLE_HEIGHT
 
-    trained = load_trained(None, model="packed_6dof")
-    planner = BestOfProposalPlanner(trained.occupancy, trained.ratios, trained.model,
-                                    proposal="uniform", num_candidates=400, top_k=400)
+    preset = resolve_planner("packed_6dof", "best-of-uniform").preset
+    preset = type(preset)(**{**preset.to_dict(), "candidates": 400, "top_k": 400})
+    planner = GraspPlanner(preset, load_trained(None, model="packed_6dof"))
     rng = np.random.default_rng(1)
-    cloud = rng.uniform([0.12, 0.12, TABLE_HEIGHT], [0.18, 0.16, 0.12], (2048, 3))
-    grasps = planner.plan(cloud, rng)
+    cloud = rng.uniform([0.12, 0.12, TABLE_HEIGHT + 0.02], [0.18, 0.16, 0.12], (2048, 3))
+    grasps = planner.plan(cloud, rng).candidates
     assert grasps.shape == (400, 7)  # the prior density is finite over the whole cube
     assert grasps[:, 2].min() >= TABLE_HEIGHT
     assert grasps[:, 2].max() <= 0.3

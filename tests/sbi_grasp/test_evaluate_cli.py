@@ -23,9 +23,8 @@ def test_every_option_has_help():
     missing = [p.name for p in evaluate.params if not getattr(p, "help", None)]
     assert missing == []
     text = _run(["--help"]).output
-    for option in ("--model-dir", "--model-dir-4dof", "--model-dir-topdown", "--rounds",
-                   "--seeds", "--first-seed", "--dynamics", "--allow-contact", "--scenario",
-                   "--oracle-candidates", "--oracle-from"):
+    for option in ("--planner", "--rounds", "--seeds", "--first-seed", "--dynamics",
+                   "--allow-contact", "--scenario", "--oracle-candidates", "--oracle-from"):
         assert option in text
 
 
@@ -36,21 +35,18 @@ def test_unknown_dynamics_or_scenario_is_a_clear_error(option, value):
     assert f"Invalid value for '{option}'" in res.output and value in res.output
 
 
-def test_model_folders_are_honoured_or_refused(tmp_path):
-    res = _run(["--planner", "heuristic", "--model-dir", str(tmp_path)])
-    assert res.exit_code == 2
-    assert "--model-dir" in res.output and "no requested planner" in res.output
-    # the reported case: map6-topdown reads --model-dir-topdown, so --model-dir alone is refused
-    res = _run(["--planner", "map6-topdown", "--model-dir", str(tmp_path)])
-    assert res.exit_code == 2 and "map6-topdown" in res.output and "--model-dir" in res.output
-    res = _run(["--planner", "heuristic", "--oracle-from", "map6"])
+def test_planner_specs_are_honoured_or_refused(tmp_path):
+    res = _run(["--planner", "heuristic", "--oracle-from", "packed_6dof"])
     assert res.exit_code == 2 and "--oracle-from" in res.output
+    res = _run(["--planner", "nowhere:default"])
+    assert res.exit_code == 1 and "no model 'nowhere'" in res.stderr
     empty = tmp_path / "not-a-model"
     empty.mkdir()
-    res = _run(["--planner", "map6-topdown", "--model-dir-topdown", str(empty), "--rounds", "1",
-                "--n-objects", "1"])
+    res = _run(["--planner", str(empty), "--rounds", "1", "--n-objects", "1"])
     assert res.exit_code != 0
     assert str(empty) in res.output + str(res.exception)  # the given folder was read
+    res = _run(["--planner", "heuristic", "--planner", "heuristic:default"])
+    assert res.exit_code == 1 and "the same row 'heuristic:default'" in res.stderr
 
 
 def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
@@ -64,10 +60,10 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     summary = json.loads(out.read_text())
     assert summary["seeds"] == [5, 6]
     assert (summary["dynamics"], summary["contact_rule"]) == ("prior", "allow-contact")
-    h, o = summary["results"]["heuristic"], summary["results"]["oracle"]
+    h, o = summary["results"]["heuristic:default"], summary["results"]["oracle"]
     for key in ("gsr", "dr"):
         assert h[key]["low"] <= h[key]["estimate"] <= h[key]["high"]
-    assert o["paired"]["against"] == "heuristic" and "gsr_difference" in o["paired"]
+    assert o["paired"]["against"] == "heuristic:default" and "gsr_difference" in o["paired"]
     for i in range(2):
         ha = h["seeds"][i]["rounds"][0]["attempts"]
         oa = o["seeds"][i]["rounds"][0]["attempts"]
@@ -82,48 +78,42 @@ def test_paired_run_writes_every_attempt_and_resumes(tmp_path):
     assert "protocol.dynamics: 'prior' there, 'vgn' now" in changed.output
 
 
-def test_checked_only_and_the_twin_rows(tmp_path):
-    res = _run(["--planner", "heuristic", "--checked-only"])
-    assert res.exit_code == 2 and "--checked-only is an option of --collision-check" in res.output
-    res = _run(["--planner", "map6", "--twin-check"])
-    assert res.exit_code == 2 and "--twin-check is an option of --collision-check" in res.output
-    res = _run(["--planner", "map6", "--collision-check", "--twin-density", "900"])
-    assert res.exit_code == 2 and "--twin-density is an option of --twin-check" in res.output
+def test_preset_rows_record_their_preset_and_a_changed_preset_starts_afresh(tmp_path):
+    """A row's rounds are stored under its preset's digest: a preset file changed under the
+    same name runs its rounds again instead of resuming another planner's."""
     out = tmp_path / "eval.json"
-    res = _run(["--planner", "map6", "--planner", "heuristic", "--collision-check",
-                "--checked-only", "--twin-check", "--twin-density", "800", "--rounds", "1",
-                "--n-objects", "1", "--out", str(out)])
+    preset = tmp_path / "twin.json"
+
+    def write(**keys):
+        preset.write_text(json.dumps({"format": "sbi_grasp.planner/1", "model": "packed_6dof",
+                                      "name": "twin", "extends": "checked", "twin_check": True,
+                                      **keys}))
+
+    write(twin_density=800)
+    args = ["--planner", str(preset), "--planner", "heuristic", "--rounds", "1", "--n-objects",
+            "1", "--out", str(out)]
+    res = _run(args)
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
-    # Each planner's most checked row only; the heuristic has no completed shapes for a twin.
-    assert set(summary["results"]) == {"map6+cc+twin", "heuristic+cc"}
-    assert summary["results"]["heuristic+cc"]["paired"]["against"] == "map6+cc+twin"
-    assert summary["models"]["twin"] == {"voxel": 0.0075, "density": 800.0}
-    info = [a["info"] for r in summary["results"]["map6+cc+twin"]["seeds"][0]["rounds"]
+    row = summary["planners"]["packed_6dof:twin"]
+    assert row["preset"]["twin_check"] is True and row["preset"]["twin_density"] == 800
+    assert summary["results"]["heuristic:default"]["paired"]["against"] == "packed_6dof:twin"
+    info = [a["info"] for r in summary["results"]["packed_6dof:twin"]["seeds"][0]["rounds"]
             for a in r["attempts"]]
-    assert info and all(isinstance(i["chosen_twin"], bool) and i["twin_bodies"] >= 1
-                        for i in info)
-    assert all("chosen" not in i for i in info)  # the check's own first choice is not it
+    assert info and all(i["seconds_twin"] > 0 for i in info)
+    folders = {p.name for p in (tmp_path / "eval.rounds").iterdir() if p.is_dir()}
+    assert f"packed_6dof:twin-{row['digest']}" in folders
+    write(twin_density=900)
+    res = _run(args)
+    assert res.exit_code == 0, res.output
+    again = json.loads(out.read_text())["planners"]["packed_6dof:twin"]
+    assert again["digest"] != row["digest"]
+    assert len({p.name for p in (tmp_path / "eval.rounds").iterdir() if p.is_dir()}) == 3
 
 
-def test_width_check_needs_the_collision_check_and_warns_in_piles(tmp_path):
-    res = _run(["--planner", "heuristic", "--width-check"])
-    assert res.exit_code == 2 and "--width-check is an option of --collision-check" in res.output
-    res = _run(["--planner", "heuristic", "--collision-check", "--width-check", "--scenario",
+def test_the_width_check_warns_in_piles(tmp_path):
+    res = _run(["--planner", "packed_6dof", "--planner", "packed_6dof:pile", "--scenario",
                 "pile", "--objects", str(tmp_path / "missing")])
-    assert "warning: --width-check" in res.output and "pile scenes" in res.output
+    assert "warning: the width check of packed_6dof:default reads" in res.output
+    assert "packed_6dof:pile" not in res.output
     assert res.exit_code != 0 and "object folder not found" in res.output
-
-
-def test_empty_check_needs_the_collision_check_and_is_stamped(tmp_path):
-    res = _run(["--planner", "heuristic", "--empty-check"])
-    assert res.exit_code == 2 and "--empty-check is an option of --collision-check" in res.output
-    out = tmp_path / "eval.json"
-    res = _run(["--planner", "heuristic", "--collision-check", "--checked-only", "--empty-check",
-                "--rounds", "1", "--n-objects", "2", "--out", str(out)])
-    assert res.exit_code == 0, res.output
-    summary = json.loads(out.read_text())
-    assert summary["models"]["empty_check"] == {"min_points": 1}
-    info = [a["info"] for r in summary["results"]["heuristic+cc"]["seeds"][0]["rounds"]
-            for a in r["attempts"]]
-    assert info and all(i["passed"] <= i["free"] + i["backed_off"] for i in info)
