@@ -322,3 +322,29 @@ def test_a_view_is_declined_with_its_reason(tmp_path, block_scene):
     assert res.grasp is None and res.chosen is None and TOO_WIDE in res.declined
     assert len(res.ranked()) == 0 and not res.passed.any()
     assert load_planner("heuristic", "bare").plan(cloud, seed=0).grasp is not None
+
+
+def test_the_reachability_check_examines_the_first_candidates(tmp_path, block_scene):
+    """The heuristic behind the Panda arm's IK and path check: the block at the workspace's
+    centre is reachable from above, so a grasp is chosen and reported reachable; a budget of
+    none declines the view."""
+    from inference.pipeline import ReachCheck
+
+    f = tmp_path / "reach.json"
+    f.write_text(json.dumps({"format": "sbi_grasp.planner/1", "model": "heuristic",
+                             "extends": "default", "reachability": True}))
+    planner = load_planner(preset_file=f)
+    try:
+        assert planner.stages()[-2:] == ["reach", "choose"]
+        res = planner.plan(block_scene.cloud, seed=0)
+        assert res.grasp is not None and res.reason[res.chosen] == PASSED
+        view = View(block_scene.cloud)
+        c = Candidates.of(res.candidates, "fixed")
+        none = ReachCheck(budget=0)
+        try:
+            chosen, declined, _ = Chooser([none])(view, c, np.random.default_rng(0))
+        finally:
+            none.close()
+        assert chosen is None and "not examined" in declined
+    finally:
+        planner.close()

@@ -99,7 +99,7 @@ def test_the_cli_prints_the_per_object_table(tmp_path, monkeypatch):
             "--out", str(tmp_path / "c.json")]
     res = CliRunner().invoke(main, [*args, "--per-object"])
     assert res.exit_code == 0, res.output
-    po = json.loads((tmp_path / "c.json").read_text())["results"]["heuristic"]["per_object"]
+    po = json.loads((tmp_path / "c.json").read_text())["results"]["heuristic:default"]["per_object"]
     for name, o in po["objects"].items():
         assert f"{o['removed']}/{o['placed']}" in next(
             line for line in res.output.splitlines() if line.startswith(name))

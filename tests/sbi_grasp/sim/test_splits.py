@@ -160,7 +160,7 @@ def test_evaluate_on_the_heldout_split_draws_only_listed_objects(tmp_path):
     assert res.exit_code == 0, res.output
     summary = json.loads(out.read_text())
     assert summary["config"]["split"] == "heldout"
-    placed = [o for s in summary["results"]["heuristic"]["seeds"] for r in s["rounds"]
+    placed = [o for s in summary["results"]["heuristic:default"]["seeds"] for r in s["rounds"]
               for o in r["objects"]]
     assert placed and set(placed) <= set(listed)
 
