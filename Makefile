@@ -54,20 +54,21 @@ models: $(STAMP)
 		--occupancy-from $(MODELS_RUNS)/packed_6dof/occupancy/net.pt
 	$(EXPORT) $(MODELS_RUNS)/topdown_4dof_packed $(SHIPPED)/topdown_4dof "make models"
 
-# The ranking ensemble of packed_6dof's default and pile presets (inference/ranker.py): the
-# candidates of those presets' own stages (the ranker left out) labelled by the simulator on
-# pile/train's training split, packed scenes behind `default` and pile scenes behind `pile`
-# (about 45 minutes each on one core; resumable, one file per round), trained on the first 320
-# rounds of each and copied beside the shipped model; rounds 320-400 are left for
-# benchmarks/bench_ranker.py.
+# The ranking ensemble of packed_6dof's presets (inference/ranker.py, ranker.pt): the candidates
+# of the `checked` preset (the MAP's 20 behind the collision check) labelled by the simulator on
+# pile/train's training split, packed and pile scenes (about 40 minutes each on one core;
+# resumable, one file per round), trained on the first 320 rounds of each and copied beside the
+# shipped model; rounds 320-400 are left for benchmarks/bench_ranker.py. Collected behind the
+# ranked presets' own stages (`--preset default`, `--preset pile`) it planned worse
+# (BENCHMARKS.md, "One planner").
 RANKER_RUNS ?= runs/ranker
 RANK = $(BIN)/python -m inference.ranker
 
 ranker: $(STAMP)
 	$(RANK) collect --objects $(MODELS_OBJECTS) --scenario packed --rounds 0:400 \
-		--out $(RANKER_RUNS)/data
+		--preset checked --out $(RANKER_RUNS)/data
 	$(RANK) collect --objects $(MODELS_OBJECTS) --scenario pile --rounds 0:400 \
-		--out $(RANKER_RUNS)/data
+		--preset checked --out $(RANKER_RUNS)/data
 	$(RANK) train $(RANKER_RUNS)/data --rounds 0:320 --out $(RANKER_RUNS)/ranker.pt
 	cp $(RANKER_RUNS)/ranker.pt $(SHIPPED)/packed_6dof/ranker.pt
 

@@ -770,11 +770,12 @@ class ResolvedPlanner:
     ranker: Path | None
 
     def digest(self) -> str:
-        """:meth:`PlannerPreset.digest` with the ranker file's bytes."""
+        """:meth:`PlannerPreset.digest`, the ranker counted by its file's bytes."""
         import hashlib
 
-        extra = "" if self.ranker is None else hashlib.sha256(self.ranker.read_bytes()).hexdigest()
-        return self.preset.digest(extra)
+        if self.ranker is None:
+            return self.preset.digest()
+        return self.preset.digest(hashlib.sha256(self.ranker.read_bytes()).hexdigest())
 
 
 def model_presets(model: str | Path | None) -> tuple[str, dict[str, PlannerPreset], Path | None]:

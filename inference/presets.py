@@ -117,11 +117,14 @@ class PlannerPreset:
         """Every key with its value (the preset's whole configuration)."""
         return json.loads(json.dumps(dataclasses.asdict(self)))
 
-    def digest(self, extra: str = "") -> str:
-        """A short SHA-256 of the configuration (not of its name or description) and ``extra``
-        (e.g. the ranker file's digest): which rows measure the same planner."""
+    def digest(self, ranker_sha256: str | None = None) -> str:
+        """A short SHA-256 of the configuration, not of its name or description: which rows
+        measure the same planner. With ``ranker_sha256`` (the ranker file's bytes' digest) the
+        ranker counts by its content, not by its file name."""
         body = {k: v for k, v in self.to_dict().items() if k not in ("name", "description")}
-        text = json.dumps(body, sort_keys=True) + extra
+        if ranker_sha256 is not None:
+            body["ranker"] = ranker_sha256
+        text = json.dumps(body, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:12]
 
     @property

@@ -9,9 +9,9 @@ them.
 
 This module learns that order where the planner works:
 
-* :func:`collect` runs clutter-removal rounds on *training* objects with the pipeline of the
-  preset that uses the ranker (:mod:`inference.pipeline`: its proposers and checks, the ranker
-  left out), executes every candidate of every view in the simulator (each from the same
+* :func:`collect` runs clutter-removal rounds on *training* objects with the pipeline of a
+  preset (:mod:`inference.pipeline`: its proposers and checks, any ranker left out; default
+  ``checked``), executes every candidate of every view in the simulator (each from the same
   state, the strict contact rule), then executes the pipeline's choice and goes on. One file
   per round (``<scenario>/round<r>.npz``, written under a temporary name and renamed), so a
   killed collection resumes.
@@ -67,10 +67,12 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
             preset: str | None = None, progress: bool = True) -> Path:
     """Label every candidate of the views of rounds ``rounds[0] … rounds[1] - 1``.
 
-    The views are those the planner that uses the ranker sees: the pipeline of the model's
-    preset (``preset``, default ``default`` in packed scenes and ``pile`` in piles when the
-    model has one) without its ranker, so its proposers and checks make the candidates, and
-    the round goes on with the grasp it chooses without the ranker (in the checks' order).
+    The views and candidates are those of a preset's pipeline without its ranker (``preset``,
+    default ``checked``: the MAP's 20 candidates behind the collision check, the stages the
+    shipped ranker was collected behind), and the round goes on with the grasp it chooses
+    without the ranker (in the checks' order). Collected behind the ranked presets' own stages
+    (``default`` in packed scenes, ``pile`` in piles: top-down copies and the empty check
+    too), a ranker planned worse (BENCHMARKS.md, "One planner").
 
     Args:
         out_dir: where ``<scenario>/round<r>.npz`` are written (finished rounds are skipped).
@@ -119,12 +121,7 @@ def collect(out_dir: str | Path, *, objects: str, scenario: str = "packed",
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     model = "packed_6dof" if model_dir is None else model_dir
-    if preset is None:
-        from inference.pipeline import model_presets
-
-        _, presets, _ = model_presets(model)
-        preset = "pile" if scenario == "pile" and "pile" in presets else "default"
-    chosen = resolve_planner(model, preset)
+    chosen = resolve_planner(model, "checked" if preset is None else preset)
     unranked = dataclasses.replace(chosen.preset, ranker=None, ranker_min_score=None)
     from inference.models_store import load_trained
 
@@ -359,8 +356,8 @@ def main(argv=None) -> None:
                    help="label under VGN's contact rule (a touching approach still closes)")
     c.add_argument("--model-dir", default=None)
     c.add_argument("--preset", default=None,
-                   help="the preset whose stages make the candidates (default: the model's "
-                        "default in packed scenes, its pile preset in piles)")
+                   help="the preset whose stages make the candidates, its ranker left out "
+                        "(default: checked)")
     c.add_argument("--out", required=True)
     t = sub.add_parser("train", help="train the ranking ensemble on collected views")
     t.add_argument("data", nargs="+", help="collection folders")

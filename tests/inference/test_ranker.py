@@ -30,7 +30,7 @@ from sbi_grasp.cli import main
 def collected(tmp_path_factory):
     root = tmp_path_factory.mktemp("ranker")
     collect(root / "data", objects="pybullet_random", scenario="packed", rounds=(0, 1),
-            progress=False)
+            preset="default", progress=False)
     return root
 
 
@@ -75,7 +75,7 @@ def test_collect_labels_every_candidate_and_resumes(collected):
     # a finished round is not collected again
     mtime = os.path.getmtime(f)
     collect(collected / "data", objects="pybullet_random", scenario="packed", rounds=(0, 1),
-            progress=False)
+            preset="default", progress=False)
     assert os.path.getmtime(f) == mtime
     with pytest.raises(ValueError, match="rounds must be"):
         collect(collected / "data", objects="pybullet_random", rounds=(3, 3))
