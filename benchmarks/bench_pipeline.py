@@ -14,6 +14,11 @@ view by view.
     git archive fb792ae | tar -x -C /tmp/fb792ae
     python benchmarks/bench_pipeline.py --against /tmp/fb792ae --objects \\
         ../shared/assets/vgn/packed [--views 12] [--preset packed_6dof:default]
+
+``--profile SPEC`` instead plans the same views with one preset (one thread, after one untimed
+plan) and prints the median seconds of each of its stages (``PlanResult.seconds``):
+
+    python benchmarks/bench_pipeline.py --profile packed_6dof --objects ../shared/assets/vgn/packed
 """
 
 from __future__ import annotations
@@ -89,6 +94,28 @@ def views(objects: str | None, seed: int, n: int) -> list[np.ndarray]:
     return [observe_round_view(config, RoundStreams(seed, r), objs) for r in range(n)]
 
 
+def profile(spec: str, clouds: list[np.ndarray], seed: int) -> None:
+    """Median seconds of each stage of ``spec`` over the views (one untimed plan first)."""
+    from inference.pipeline import load_planner, planner_spec
+    from sbi_grasp.evaluation import RoundStreams
+
+    model, preset, preset_file = planner_spec(spec)
+    planner = load_planner(model, preset, preset_file=preset_file)
+    planner.plan_cloud(clouds[0], np.random.default_rng(0))
+    seconds: dict[str, list[float]] = {}
+    for i, cloud in enumerate(clouds):
+        res = planner.plan_cloud(cloud, RoundStreams(seed, i).planner(0))
+        for stage, t in res.seconds.items():
+            seconds.setdefault(stage, []).append(t)
+    total = np.median(seconds["total"])
+    print(f"{planner.name}: {len(clouds)} views, one thread")
+    print(f"{'stage':<16} {'median s':>9} {'range':>15} {'share of total':>15}")
+    for stage, t in seconds.items():
+        t = np.asarray(t)
+        print(f"{stage:<16} {np.median(t):9.4f} {t.min():7.4f}–{t.max():.4f} "
+              f"{100 * np.median(t) / total:14.0f} %")
+
+
 def main() -> None:
     import torch
 
@@ -96,16 +123,23 @@ def main() -> None:
     from sbi_grasp.evaluation import RoundStreams
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--against", type=Path, required=True,
+    ap.add_argument("--against", type=Path, default=None,
                     help="a checkout of the earlier commit (git archive)")
+    ap.add_argument("--profile", default=None, metavar="SPEC",
+                    help="time each stage of this planner spec instead")
     ap.add_argument("--objects", default=None, help="evaluation objects (test split)")
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--preset", action="append", choices=sorted(ROWS), default=None,
                     help="presets to compare (repeatable; default: all of ROWS)")
     args = ap.parse_args()
+    if (args.against is None) == (args.profile is None):
+        ap.error("give --against DIR or --profile SPEC")
     torch.set_num_threads(1)
     clouds = views(args.objects, args.seed, args.views)
+    if args.profile is not None:
+        profile(args.profile, clouds, args.seed)
+        return
     print(f"{len(clouds)} views (seed {args.seed}, rounds 0-{len(clouds) - 1}, first attempt); "
           f"baseline {args.against}")
     print(f"{'preset':<38} {'same grasp':>10} {'pipeline s':>11} {'baseline s':>11}")
