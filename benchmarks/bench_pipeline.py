@@ -16,7 +16,8 @@ view by view.
         ../shared/assets/vgn/packed [--views 12] [--preset packed_6dof:default]
 
 ``--profile SPEC`` instead plans the same views with one preset (one thread, after one untimed
-plan) and prints the median seconds of each of its stages (``PlanResult.seconds``):
+plan) and prints the median seconds of each of its stages (``PlanResult.seconds``); without
+``--against`` it profiles ``packed_6dof``:
 
     python benchmarks/bench_pipeline.py --profile packed_6dof --objects ../shared/assets/vgn/packed
 """
@@ -133,8 +134,10 @@ def main() -> None:
     ap.add_argument("--preset", action="append", choices=sorted(ROWS), default=None,
                     help="presets to compare (repeatable; default: all of ROWS)")
     args = ap.parse_args()
-    if (args.against is None) == (args.profile is None):
-        ap.error("give --against DIR or --profile SPEC")
+    if args.against is not None and args.profile is not None:
+        ap.error("give --against DIR or --profile SPEC, not both")
+    if args.against is None and args.profile is None:
+        args.profile = "packed_6dof"  # what `make bench` runs
     torch.set_num_threads(1)
     clouds = views(args.objects, args.seed, args.views)
     if args.profile is not None:
