@@ -59,7 +59,7 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
     from scipy import ndimage
     from scipy.spatial import ConvexHull, QhullError
 
-    from sbi_grasp.sim.scene import VGN_DYNAMICS, _add_table
+    from sbi_grasp.sim.scene import VGN_DYNAMICS, add_table
 
     if not (np.isfinite(voxel) and 0.002 <= voxel <= 0.03):
         raise ValueError(f"voxel must be a cell size in [0.002, 0.03] m, got {voxel}")
@@ -72,7 +72,7 @@ def twin_scene(world, occupancy: OccupancyQuery, points: Any, *, voxel: float = 
         raise ValueError(f"points must be a finite (M, 3) array, got shape {P.shape}")
     friction = VGN_DYNAMICS["object_lateral_friction"] if friction is None else friction
     p = world.p
-    _add_table(world, (0.0, 0.0, 0.0))  # the scenes' table at its nominal pose
+    add_table(world, (0.0, 0.0, 0.0))  # the scenes' table at its nominal pose
 
     n = int(round(WORKSPACE_SIZE / voxel))
     nz = int(round((WORKSPACE_SIZE - TABLE_HEIGHT) / voxel))

@@ -88,6 +88,7 @@ __all__ = [
     "SceneLatent",
     "Scene",
     "build_scene",
+    "add_table",
     "TABLE_HALF_EXTENTS",
     "TABLE_LATERAL_FRICTION",
     "PLACEMENT_HALF_WIDTH",
@@ -303,7 +304,7 @@ class Scene:
         if not isinstance(latent, SceneLatent):
             raise TypeError(f"expected a SceneLatent, got {type(latent).__name__}")
         world.reset()
-        table_id = _add_table(world, latent.table_pose)
+        table_id = add_table(world, latent.table_pose)
         ids, specs = [], {}
         for urdf, scale, pose in zip(latent.urdf_paths, latent.scales, latent.object_poses,
                                      strict=True):
@@ -463,7 +464,7 @@ def build_scene(world: World, object_set: ObjectSet, rng: np.random.Generator,
     noise_seed = int(rng.integers(0, 2**31 - 1))
 
     world.reset()
-    table_id = _add_table(world, table_pose)
+    table_id = add_table(world, table_pose)
     T_ws_table = _table_matrix(table_pose)
     ids: list[int] = []
     specs: dict[int, ObjectSpec] = {}
@@ -641,7 +642,9 @@ def _table_matrix(table_pose: Sequence[float]) -> np.ndarray:
                        [0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)])
 
 
-def _add_table(world: World, table_pose: Sequence[float]) -> int:
+def add_table(world: World, table_pose: Sequence[float]) -> int:
+    """Add the scenes' table (a box whose top is the table plane of ``table_pose``) to
+    ``world``; returns its body id."""
     p = world.p
     T = _table_matrix(table_pose)
     centre = T[:3, 3] - np.array([0.0, 0.0, TABLE_HALF_EXTENTS[2]])
