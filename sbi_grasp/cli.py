@@ -515,9 +515,9 @@ def _int_list(value: str | None, hint: str) -> list[int] | None:
               show_default=True, help="GeodesicHMC chains per scene and variant (as many as "
                                       "--samples: one draw per chain after warm-up)")
 @click.option("--warmup", "warmup_steps", type=click.IntRange(min=0), default=50,
-              show_default=True)
+              show_default=True, help="GeodesicHMC warm-up steps of every chain")
 @click.option("--leapfrog-steps", "num_steps", type=click.IntRange(min=1), default=6,
-              show_default=True)
+              show_default=True, help="leapfrog steps of every GeodesicHMC transition")
 @click.option("--members/--no-members", default=True, show_default=True,
               help="also score every ensemble member alone")
 @click.option("--control-truths", type=click.IntRange(min=0), default=16, show_default=True,
