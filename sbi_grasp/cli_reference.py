@@ -40,14 +40,14 @@ def markdown() -> str:
     """The reference of ``sbi-grasp`` and every command, as Markdown."""
     from sbi_grasp.cli import main
 
-    root = click.Context(main, info_name="sbi-grasp")
+    root = click.Context(main, info_name="sbi-grasp", **main.context_settings)
     lines = ["# The `sbi-grasp` command line", "",
              "Written from the commands by `python -m sbi_grasp.cli_reference`; "
              "`sbi-grasp COMMAND --help` prints the same.", ""]
     lines += _command(root, main, "sbi-grasp")
     for name in sorted(main.commands):
         command = main.commands[name]
-        ctx = click.Context(command, info_name=name, parent=root)
+        ctx = click.Context(command, info_name=name, parent=root, **command.context_settings)
         lines += _command(ctx, command, f"sbi-grasp {name}")
     return "\n".join(lines).rstrip() + "\n"
 
