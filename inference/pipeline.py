@@ -35,6 +35,7 @@ stored beside the model's weights.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import dataclass, field
@@ -49,6 +50,7 @@ from inference.presets import (
     PlannerPreset,
     PresetError,
     heuristic_presets_path,
+    preset_file_model,
     read_preset_file,
     read_presets,
 )
@@ -593,8 +595,9 @@ class PlanResult:
     Attributes:
         grasp: ``(7,)`` the chosen grasp ``(x, q)`` in F_S, or ``None`` when declined.
         declined: why no grasp was chosen (``None`` when one was).
-        candidates, proposed, stage, log_prob, passed, reason, score, backoff: the
-            :class:`Candidates` columns, one row per candidate.
+        record: the view's :class:`Candidates`; its columns read as ``candidates`` (its
+            ``poses``), ``proposed``, ``stage``, ``log_prob``, ``passed``, ``reason``,
+            ``score``, ``backoff``, one row per candidate.
         order: indices of the candidates in the planner's preference, the chosen one first
             (the passed ones by rank, then the failed in the checks' order).
         chosen: index of the chosen candidate (``None`` when declined).
@@ -605,20 +608,22 @@ class PlanResult:
 
     grasp: np.ndarray | None
     declined: str | None
-    candidates: np.ndarray
-    proposed: np.ndarray
-    stage: np.ndarray
-    log_prob: np.ndarray
-    passed: np.ndarray
-    reason: np.ndarray
-    score: np.ndarray
-    backoff: np.ndarray
+    record: Candidates
     order: np.ndarray
     chosen: int | None
     preset: str
     preset_json: str
     seconds: dict[str, float]
     points: np.ndarray
+
+    candidates = property(lambda self: self.record.poses)
+    proposed = property(lambda self: self.record.proposed)
+    stage = property(lambda self: self.record.stage)
+    log_prob = property(lambda self: self.record.log_prob)
+    passed = property(lambda self: self.record.passed)
+    reason = property(lambda self: self.record.reason)
+    score = property(lambda self: self.record.score)
+    backoff = property(lambda self: self.record.backoff)
 
     def ranked(self) -> np.ndarray:
         """The candidates ``(K, 7)`` in preference order, the chosen first; none if declined."""
@@ -659,6 +664,7 @@ class GraspPlanner:
             raise PresetError(f"preset {preset.name!r} needs a trained model (its proposer "
                               f"{preset.proposer!r} reads one)")
         self.preset, self.model = preset, model
+        self.preset_json = json.dumps(preset.to_dict())
         self.label = label or preset.name
         self.proposers = [{"map": MapProposer, "sample": SampleProposer,
                            "heuristic": HeuristicProposer}.get(preset.proposer, BestOfProposer)
@@ -713,15 +719,10 @@ class GraspPlanner:
         chosen, declined, order = self.chooser(view, cands, rng)
         seconds["choose"] = time.perf_counter() - t0
         seconds["total"] = time.perf_counter() - t_all
-        import json
-
         return PlanResult(
             grasp=None if chosen is None else cands.poses[chosen].copy(), declined=declined,
-            candidates=cands.poses, proposed=cands.proposed, stage=cands.stage,
-            log_prob=cands.log_prob, passed=cands.passed, reason=cands.reason,
-            score=cands.score, backoff=cands.backoff, order=order, chosen=chosen,
-            preset=self.preset.name, preset_json=json.dumps(self.preset.to_dict()),
-            seconds=seconds, points=np.asarray(points))
+            record=cands, order=order, chosen=chosen, preset=self.preset.name,
+            preset_json=self.preset_json, seconds=seconds, points=np.asarray(points))
 
     def plan(self, points: np.ndarray, seed: int | np.random.Generator | None = 0
              ) -> PlanResult:
@@ -805,13 +806,7 @@ def resolve_planner(model: str | Path | None = "packed_6dof", preset: str | None
     if preset_file is not None:
         if preset is not None:
             raise PresetError("give a preset name or a preset file, not both")
-        import json
-
-        try:
-            named = json.loads(Path(preset_file).read_text()).get("model")
-        except (OSError, ValueError, AttributeError):
-            named = None  # read_preset_file names the problem
-        model = named if isinstance(named, str) else model
+        model = preset_file_model(preset_file) or model
         _, presets, root = model_presets(model)
         _, chosen = read_preset_file(preset_file, presets)
     else:
@@ -875,10 +870,9 @@ class ProtocolPlanner:
     def __init__(self, planner: GraspPlanner) -> None:
         self.planner, self.name = planner, planner.name
         self.last: dict[str, Any] = {}
-        self.result: PlanResult | None = None
 
     def plan(self, points: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        res = self.result = self.planner.plan_cloud(points, rng)
+        res = self.planner.plan_cloud(points, rng)
         c = res.chosen
         scored = np.isfinite(res.score)
         self.last = {"candidates": int(len(res.candidates)), "passed": int(res.passed.sum()),
@@ -930,9 +924,8 @@ class EvaluationPlanners:
             if spec == "oracle":
                 digest = None
                 if self.oracle_from is not None:
-                    digest = resolve_planner(*planner_spec(self.oracle_from)[:2],
-                                             preset_file=planner_spec(self.oracle_from)[2]
-                                             ).digest()
+                    model, preset, preset_file = planner_spec(self.oracle_from)
+                    digest = resolve_planner(model, preset, preset_file=preset_file).digest()
                 rows.append(Variant("oracle", "oracle", None, digest))
                 continue
             model, preset, preset_file = planner_spec(spec)

@@ -36,7 +36,8 @@ from pathlib import Path
 from typing import Any
 
 __all__ = ["PlannerPreset", "PresetError", "PRESET_FORMAT", "DEFAULTS", "GENERIC_PRESETS",
-           "read_presets", "read_preset_file", "preset_from_dict", "heuristic_presets_path"]
+           "read_presets", "read_preset_file", "preset_file_model", "preset_from_dict",
+           "heuristic_presets_path"]
 
 PRESET_FORMAT = "sbi_grasp.planner/1"
 PROPOSERS = ("map", "sample", "best-of-p0", "best-of-uniform", "heuristic")
@@ -281,16 +282,26 @@ def read_presets(path: str | Path | None, table: dict[str, Any] | None = None
     return default, presets
 
 
+def _file_model(data: dict[str, Any], where: str) -> str | None:
+    model = data.get("model")
+    if model is not None and not isinstance(model, str):
+        raise PresetError(f"{where}: key 'model': expected a model name or folder, got "
+                          f"{model!r}")
+    return model
+
+
+def preset_file_model(path: str | Path) -> str | None:
+    """The ``model`` a file of one preset names (``None`` when it names none)."""
+    return _file_model(_read_json(Path(path)), str(path))
+
+
 def read_preset_file(path: str | Path, base: dict[str, PlannerPreset] | None = None
                      ) -> tuple[str | None, PlannerPreset]:
     """A user's file of one preset: ``(its model or None, the preset)``. ``extends`` names a
     preset of ``base`` (the model's presets)."""
     where = str(path)
     data = _read_json(Path(path))
-    model = data.get("model")
-    if model is not None and not isinstance(model, str):
-        raise PresetError(f"{where}: key 'model': expected a model name or folder, got "
-                          f"{model!r}")
+    model = _file_model(data, where)
     keys = {k: v for k, v in data.items() if k not in ("format", "model", "name")}
     name = data.get("name", Path(path).stem)
     if not isinstance(name, str) or not name:

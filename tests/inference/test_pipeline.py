@@ -274,7 +274,9 @@ def test_the_default_plan_is_the_best_scored_passed_candidate(default_planner, p
     np.testing.assert_array_equal(res.grasp, res.candidates[c])
     assert res.passed[c] and res.reason[c] == PASSED
     assert res.score[c] == np.nanmax(res.score[res.passed])  # the best-scored passed one
-    assert np.isnan(res.score[~np.isfinite(res.score)]).all()
+    # scored: every candidate the checks before the ranker passed, and none they failed
+    unranked = ~res.passed & ~np.isin(res.reason.astype(str), [TOO_WIDE, OVER_WIDE])
+    assert np.isfinite(res.score[res.passed]).all() and np.isnan(res.score[unranked]).all()
     assert (res.reason[res.passed] == PASSED).all() and (res.reason[~res.passed] != PASSED).all()
     assert sorted(res.order.tolist()) == list(range(n)) and res.order[0] == c
     assert set(res.seconds) == {"map", "vertical_copy", "collision", "empty", "ranker",
